@@ -1,0 +1,3 @@
+from ibmvs_cli.main import main
+
+main()

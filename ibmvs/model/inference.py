@@ -1,0 +1,51 @@
+"""Depth estimation for one reference view of any size: padding, inference mode, cropping."""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from ibmvs.model.network import IBMVS, DepthOutput, Features, ViewCameras
+
+
+def pad_to_multiple(images: torch.Tensor, multiple: int, size: tuple[int, int] | None = None) -> torch.Tensor:
+    """Zero-pad ``[..., H, W]`` on the right and bottom to ``size`` or the next multiple.
+
+    Padding on the right/bottom leaves the intrinsics unchanged (COLMAP corner convention).
+    """
+    H, W = images.shape[-2:]
+    Ht, Wt = size if size is not None else (-(-H // multiple) * multiple, -(-W // multiple) * multiple)
+    if (Ht, Wt) == (H, W):
+        return images
+    lead = images.shape[:-3]
+    x = images.reshape(-1, *images.shape[-3:])
+    x = F.pad(x, (0, Wt - W, 0, Ht - H))
+    return x.reshape(*lead, *x.shape[-3:])
+
+
+@torch.inference_mode()
+def estimate_depth(model: IBMVS, ref_image: torch.Tensor, src_images: torch.Tensor, cams: ViewCameras,
+                   depth_min: torch.Tensor, depth_max: torch.Tensor, iterations: int | None = None,
+                   return_history: bool = False) -> DepthOutput:
+    """Depth of references of any size.
+
+    Args:
+        ref_image: ``[B, 3, H, W]`` RGB in [0, 1].
+        src_images: ``[B, S, 3, Hs, Ws]`` (all sources of one size; pad beforehand otherwise).
+        cams: cameras at the images' own grids (unchanged by the padding done here).
+        depth_min, depth_max: ``[B]``.
+    Returns:
+        :class:`DepthOutput` cropped back to ``[B, 1, H, W]`` (history tensors stay padded).
+    """
+    H, W = ref_image.shape[-2:]
+    stride = model.cfg.stride
+    Hp = -(-max(H, src_images.shape[-2]) // stride) * stride
+    Wp = -(-max(W, src_images.shape[-1]) // stride) * stride
+    ref = pad_to_multiple(ref_image, stride, (Hp, Wp))
+    src = pad_to_multiple(src_images, stride, (Hp, Wp))
+    out = model(ref, src, cams, depth_min, depth_max, iterations, return_history)
+    out.depth = out.depth[..., :H, :W]
+    out.inv_depth = out.inv_depth[..., :H, :W]
+    return out
+
+
+__all__ = ["estimate_depth", "pad_to_multiple", "Features", "ViewCameras"]

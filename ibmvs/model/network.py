@@ -1,0 +1,179 @@
+"""IB-MVS: FPN + three-level D-Net/W-Net, and the iterative depth inference of Sec. 3.2."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn as nn
+
+from ibmvs import ops
+from ibmvs.geometry import inverse_depth_range
+from ibmvs.model.config import ModelConfig
+from ibmvs.model.dnet import DNet, downscale_pyramid
+from ibmvs.model.fpn import FeaturePyramid
+from ibmvs.model.layers import EpipolarCameras
+from ibmvs.model.wnet import WNet
+
+NUM_LEVELS = 3  # quarter, half, full resolution (l = 0, 1, 2)
+
+
+@dataclass
+class Features:
+    """FPN features of ``N`` images: ``levels[l]`` is ``[N, F_l, H / 2^(2-l), W / 2^(2-l)]``."""
+
+    levels: list[torch.Tensor]
+
+    @staticmethod
+    def cat(items: list["Features"]) -> "Features":
+        return Features([torch.cat([f.levels[l] for f in items], 0) for l in range(NUM_LEVELS)])
+
+    def to(self, *args, **kwargs) -> "Features":
+        return Features([x.to(*args, **kwargs) for x in self.levels])
+
+
+@dataclass
+class ViewCameras:
+    """Cameras of ``B`` reference views with ``S`` sources each, at the full (padded) image grid.
+
+    ``K_ref [B, 3, 3]``, ``K_src [B, S, 3, 3]``, and the source-from-reference poses
+    ``R [B, S, 3, 3]``, ``t [B, S, 3]`` (see :func:`ibmvs.geometry.relative_pose`).
+    """
+
+    K_ref: torch.Tensor
+    K_src: torch.Tensor
+    R: torch.Tensor
+    t: torch.Tensor
+
+    def check(self, B: int, S: int) -> None:
+        for name, x, shape in (("K_ref", self.K_ref, (B, 3, 3)), ("K_src", self.K_src, (B, S, 3, 3)),
+                               ("R", self.R, (B, S, 3, 3)), ("t", self.t, (B, S, 3))):
+            if tuple(x.shape) != shape:
+                raise ValueError(f"ViewCameras.{name} has shape {tuple(x.shape)}, expected {shape}")
+
+
+@dataclass
+class Context:
+    """Everything that depends only on the reference and the sources, computed once per view."""
+
+    B: int
+    S: int
+    size: tuple[int, int]  # (H, W) of the full-resolution grid
+    ref_terms: list[list[torch.Tensor]]  # per level: Conv1, Conv3, Conv6 repeated per source [B*S, ...]
+    src_pyramids: list[list[torch.Tensor]]  # per level: source features at the 3 internal grids
+    cams: list[EpipolarCameras]  # per downscale exponent e = 0..4 (grid of size / 2^e)
+
+
+@dataclass
+class LevelOutput:
+    """One level's output for all sources: masks ``B_s`` and W-Net outputs ``w_s``, ``[B, S, h, w]``."""
+
+    masks: torch.Tensor
+    weights_logit: torch.Tensor
+
+
+@dataclass
+class Iteration:
+    """What iteration ``t`` saw and produced (kept when ``return_history=True``)."""
+
+    t: int
+    inv_depth: torch.Tensor  # H^t [B, 1, H, W]
+    levels: list[LevelOutput]  # B_s^t, w_s^t at quarter, half, full resolution
+    per_source: torch.Tensor  # H_s^{t+1} [B, S, H, W]
+
+
+@dataclass
+class DepthOutput:
+    depth: torch.Tensor  # d = 1 / H^T, [B, 1, H, W]
+    inv_depth: torch.Tensor  # H^T, [B, 1, H, W]
+    history: list[Iteration] = field(default_factory=list)
+
+
+class IBMVS(nn.Module):
+    """The IB-MVS network. See :meth:`infer` for the algorithm."""
+
+    def __init__(self, cfg: ModelConfig | None = None):
+        super().__init__()
+        self.cfg = (cfg or ModelConfig()).validate()
+        F = self.cfg.features
+        slope = self.cfg.leaky_slope
+        self.fpn = FeaturePyramid(F, self.cfg.fpn_base_channels)
+        self.dnets = nn.ModuleList(
+            DNet(F[l], 4 * F[l - 1] if l else 0, slope, self.cfg.kernel_taps) for l in range(NUM_LEVELS)
+        )
+        self.wnets = nn.ModuleList(WNet(F[l], F[l - 1] if l else None, slope) for l in range(NUM_LEVELS))
+
+    # ------------------------------------------------------------------ features and context
+    def encode(self, images: torch.Tensor) -> Features:
+        """FPN features of ``images [N, 3, H, W]`` (RGB in [0, 1], H and W multiples of 16)."""
+        H, W = images.shape[-2:]
+        if images.dim() != 4 or images.shape[1] != 3 or H % self.cfg.stride or W % self.cfg.stride:
+            raise ValueError(f"images must be [N, 3, H, W] with H, W multiples of {self.cfg.stride}, got {tuple(images.shape)}")
+        return Features(self.fpn(images))
+
+    def prepare(self, ref: Features, src: Features, cams: ViewCameras) -> Context:
+        """Reference-only convolutions, source pyramids and per-grid cameras (once per view).
+
+        ``ref`` holds ``B`` images, ``src`` holds ``B * S`` images ordered reference-major.
+        """
+        B = ref.levels[0].shape[0]
+        S = src.levels[0].shape[0] // B
+        if S < 1 or src.levels[0].shape[0] != B * S:
+            raise ValueError(f"src must hold B*S images (B={B}), got {src.levels[0].shape[0]}")
+        cams.check(B, S)
+        H, W = ref.levels[-1].shape[-2:]
+        K_ref = cams.K_ref.float().repeat_interleave(S, 0)
+        K_src, R, t = (x.float().flatten(0, 1) for x in (cams.K_src, cams.R, cams.t))
+        grid_cams = [EpipolarCameras.at_scale(K_ref, K_src, R, t, 0.5**e) for e in range(NUM_LEVELS + 2)]
+        ref_terms, src_pyramids = [], []
+        for l, dnet in enumerate(self.dnets):
+            terms = dnet.reference_terms(downscale_pyramid(ref.levels[l]))
+            ref_terms.append([x.repeat_interleave(S, 0) for x in terms])
+            src_pyramids.append(downscale_pyramid(src.levels[l]))
+        return Context(B, S, (H, W), ref_terms, src_pyramids, grid_cams)
+
+    # ------------------------------------------------------------------ one decision
+    def decide(self, ctx: Context, inv_depth: torch.Tensor) -> list[LevelOutput]:
+        """D-Net and W-Net at the three levels for hypothesis ``inv_depth [B, 1, H, W]``.
+
+        Returns per level ``l`` (quarter, half, full) the masks ``B_s`` and W-Net outputs
+        ``w_s``, each ``[B, S, H / 2^(2-l), W / 2^(2-l)]``.
+        """
+        B, S = ctx.B, ctx.S
+        h = downscale_pyramid(inv_depth.detach().float().repeat_interleave(S, 0), NUM_LEVELS + 2)
+        out, fo_d, fo_w = [], None, None
+        for l in range(NUM_LEVELS):
+            e = NUM_LEVELS - 1 - l  # downscale exponent of this level's full grid
+            mask, fo_d = self.dnets[l](ctx.ref_terms[l], ctx.src_pyramids[l], h[e:e + 3], ctx.cams[e:e + 3], fo_d)
+            w, fo_w = self.wnets[l](ops.entropy(mask, self.cfg.entropy_eps).to(mask.dtype), fo_w)
+            hl, wl = mask.shape[-2:]
+            out.append(LevelOutput(mask.view(B, S, hl, wl), w.view(B, S, hl, wl)))
+        return out
+
+    # ------------------------------------------------------------------ the algorithm
+    def infer(self, ref: Features, src: Features, cams: ViewCameras, depth_min: torch.Tensor,
+              depth_max: torch.Tensor, iterations: int | None = None, return_history: bool = False) -> DepthOutput:
+        """Iterative depth inference (Sec. 3.2). ``depth_min, depth_max``: ``[B]``."""
+        T = iterations or self.cfg.iterations
+        ctx = self.prepare(ref, src, cams)
+        D_min, D_max, R = inverse_depth_range(depth_min.float(), depth_max.float())  # R < 0
+        H = ((D_max + D_min) / 2).view(-1, 1, 1, 1).expand(ctx.B, 1, *ctx.size).contiguous()  # H^0
+        history = []
+        for t in range(T):
+            levels = self.decide(ctx, H)  # B_s^t, w_s^t at all levels
+            full = levels[-1]  # the full-resolution level drives the update
+            step = R / 2 ** (t + 1)  # ΔR^t = R / 2^(t+1)
+            # Eq. 2: H_s^{t+1} = H^t - ΔR^t (2 B_s^t - 1);  Eq. 3: H^{t+1} = Σ_s W_s H_s / Σ_s W_s
+            H_next, H_s = ops.hypothesis_update(H, full.masks, full.weights_logit, step, self.cfg.fusion)
+            if return_history:
+                history.append(Iteration(t, H, levels, H_s))
+            H = H_next.detach()  # no back-propagation across iterations
+        return DepthOutput(depth=1.0 / H, inv_depth=H, history=history)
+
+    def forward(self, ref_images, src_images, cams: ViewCameras, depth_min, depth_max, iterations=None,
+                return_history=False) -> DepthOutput:
+        """Depth of ``ref_images [B, 3, H, W]`` from ``src_images [B, S, 3, H, W]``."""
+        B, S = src_images.shape[:2]
+        feats = self.encode(torch.cat([ref_images, src_images.flatten(0, 1)], 0))
+        ref = Features([x[:B] for x in feats.levels])
+        src = Features([x[B:] for x in feats.levels])
+        return self.infer(ref, src, cams, depth_min, depth_max, iterations, return_history)

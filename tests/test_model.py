@@ -1,0 +1,383 @@
+"""The IB-MVS network and its depth inference (pure-PyTorch path)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ibmvs import ops
+from ibmvs.geometry import epipolar_sample_points, relative_pose
+from ibmvs.model import IBMVS, LevelOutput, ModelConfig, ViewCameras, estimate_depth, load_model, save_checkpoint
+from ibmvs.ops import _torch_impl
+
+
+def look_at(center, target, up=(0.0, -1.0, 0.0)):
+    """cam_from_world (R, t) of a camera at ``center`` looking at ``target`` (float64 numpy)."""
+    center, target, up = (np.asarray(v, float) for v in (center, target, up))
+    z = target - center
+    z /= np.linalg.norm(z)
+    x = np.cross(up, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return R, -R @ center
+
+
+def small_rig(S=2, H=32, W=48, f=40.0, baseline=0.15):
+    """A reference camera and S sources around it, all looking at a point ~2 units away."""
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    Rr, tr = look_at([0, 0, 0], [0, 0, 2])
+    srcs = [look_at([baseline * math.cos(2 * math.pi * s / S), 0.5 * baseline * math.sin(2 * math.pi * s / S), 0], [0, 0, 2])
+            for s in range(S)]
+    return K, (Rr, tr), srcs
+
+
+def rig_cameras(K, ref, srcs, dtype=torch.float32):
+    Rr, tr = (torch.tensor(x, dtype=torch.float64) for x in ref)
+    Rs = torch.tensor(np.stack([s[0] for s in srcs]))
+    ts = torch.tensor(np.stack([s[1] for s in srcs]))
+    R, t = relative_pose(Rr, tr, Rs, ts)
+    Kt = torch.tensor(K)
+    S = len(srcs)
+    return ViewCameras(Kt[None].to(dtype), Kt.expand(1, S, 3, 3).to(dtype), R[None].to(dtype), t[None].to(dtype))
+
+
+# ----------------------------------------------------------------------------------- shapes
+@pytest.mark.parametrize("S", [1, 4])
+def test_forward_shapes_and_range(S):
+    torch.manual_seed(0)
+    model = IBMVS().eval()
+    K, ref, srcs = small_rig(S, 32, 48)
+    cams = rig_cameras(K, ref, srcs)
+    out = estimate_depth(model, torch.rand(1, 3, 32, 48), torch.rand(1, S, 3, 32, 48), cams,
+                         torch.tensor([1.0]), torch.tensor([4.0]), iterations=3, return_history=True)
+    assert out.depth.shape == (1, 1, 32, 48) and out.depth.dtype == torch.float32
+    assert torch.isfinite(out.depth).all()
+    # the hypothesis never leaves the range [d_min, d_max]
+    assert out.depth.min() >= 1.0 - 1e-5 and out.depth.max() <= 4.0 + 1e-5
+    assert len(out.history) == 3
+    for lvl, size in zip(out.history[0].levels, [(8, 12), (16, 24), (32, 48)]):
+        assert lvl.masks.shape == (1, S, *size) and lvl.weights_logit.shape == (1, S, *size)
+        assert (lvl.masks >= 0).all() and (lvl.masks <= 1).all()
+    assert out.history[0].per_source.shape == (1, S, 32, 48)
+
+
+def test_odd_image_size_is_padded_and_cropped():
+    torch.manual_seed(0)
+    model = IBMVS().eval()
+    K, ref, srcs = small_rig(2, 37, 53)
+    out = estimate_depth(model, torch.rand(1, 3, 37, 53), torch.rand(1, 2, 3, 37, 53), rig_cameras(K, ref, srcs),
+                         torch.tensor([1.0]), torch.tensor([4.0]), iterations=2)
+    assert out.depth.shape == (1, 1, 37, 53)
+    assert torch.isfinite(out.depth).all()
+
+
+def test_encode_rejects_unpadded_sizes():
+    with pytest.raises(ValueError, match="multiples of 16"):
+        IBMVS().encode(torch.rand(1, 3, 30, 48))
+
+
+def test_bfloat16_autocast_runs_and_stays_close():
+    torch.manual_seed(0)
+    model = IBMVS().eval()
+    K, ref, srcs = small_rig(2, 32, 48)
+    cams = rig_cameras(K, ref, srcs)
+    args = (torch.rand(1, 3, 32, 48), torch.rand(1, 2, 3, 32, 48), cams, torch.tensor([1.0]), torch.tensor([4.0]), 2)
+    ref_out = estimate_depth(model, *args)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        bf = estimate_depth(model, *args)
+    assert bf.depth.dtype == torch.float32  # the hypothesis is kept in float32
+    rel = ((bf.depth - ref_out.depth).abs() / ref_out.depth).max().item()
+    assert rel < 0.05
+
+
+def test_batch_of_references_matches_single():
+    torch.manual_seed(1)
+    model = IBMVS().eval()
+    K, ref, srcs = small_rig(2, 32, 32)
+    cams = rig_cameras(K, ref, srcs)
+    imgs = torch.rand(2, 3, 32, 32)
+    src = torch.rand(2, 2, 3, 32, 32)
+    cams2 = ViewCameras(*(torch.cat([x, x]) for x in (cams.K_ref, cams.K_src, cams.R, cams.t)))
+    both = estimate_depth(model, imgs, src, cams2, torch.tensor([1.0, 2.0]), torch.tensor([4.0, 6.0]), 2)
+    one = estimate_depth(model, imgs[1:], src[1:], cams, torch.tensor([2.0]), torch.tensor([6.0]), 2)
+    torch.testing.assert_close(both.depth[1:], one.depth, rtol=1e-5, atol=1e-6)
+
+
+# ------------------------------------------------------------------- update rule and its sign
+def oracle_decide(gt_inv_depth):
+    """A perfect D-Net (B = 1 where the true depth is in front of the hypothesis) and W = 1."""
+
+    def decide(ctx, H):
+        masks = (gt_inv_depth > H).float().expand(ctx.B, ctx.S, *H.shape[-2:])
+        return [LevelOutput(masks, torch.zeros_like(masks))]
+
+    return decide
+
+
+@pytest.mark.parametrize("fusion", ["wnet", "mean"])
+def test_oracle_update_converges_with_right_steps(fusion):
+    torch.manual_seed(0)
+    model = IBMVS(ModelConfig(fusion=fusion)).eval()
+    H, W, T = 16, 16, 9
+    d_min, d_max = 0.5, 10.0
+    gt_depth = torch.empty(1, 1, H, W).uniform_(d_min, d_max)
+    gt_inv = 1.0 / gt_depth
+    model.decide = oracle_decide(gt_inv)
+    K, ref, srcs = small_rig(3, H, W)
+    feats = model.encode(torch.rand(4, 3, H, W))
+    from ibmvs.model import Features
+
+    out = model.infer(Features([x[:1] for x in feats.levels]), Features([x[1:] for x in feats.levels]),
+                      rig_cameras(K, ref, srcs), torch.tensor([d_min]), torch.tensor([d_max]), T, return_history=True)
+    R = (1 / d_max - 1 / d_min) / 2
+    assert R < 0  # the paper's R is negative
+    err = (out.inv_depth - gt_inv).abs()
+    assert err.max().item() <= abs(R) / 2**T + 1e-6
+    # every step moves towards the truth: B = 1 (true depth in front) must increase H (step towards the camera)
+    for it, nxt in zip(out.history, out.history[1:] + [None]):
+        H_t = it.inv_depth
+        H_next = nxt.inv_depth if nxt is not None else out.inv_depth
+        step_sign = torch.sign(H_next - H_t)
+        want = torch.where(gt_inv > H_t, 1.0, -1.0)
+        assert torch.equal(step_sign, want)
+        assert torch.allclose((H_next - H_t).abs(), torch.full_like(H_t, abs(R) / 2 ** (it.t + 1)), rtol=1e-4)
+
+
+def test_hypothesis_update_float64_definition():
+    torch.manual_seed(0)
+    B, S, H, W = 2, 3, 5, 4
+    h = torch.rand(B, 1, H, W, dtype=torch.float64) + 0.5
+    masks = torch.rand(B, S, H, W, dtype=torch.float64)
+    w = torch.randn(B, S, H, W, dtype=torch.float64)
+    step = torch.tensor([-0.1, -0.3], dtype=torch.float64)
+    fused, per_source = _torch_impl.hypothesis_update(h, masks, w, step, "wnet")
+    for b in range(B):
+        for i in range(H):
+            for j in range(W):
+                hs = [h[b, 0, i, j].item() - step[b].item() * (2 * masks[b, s, i, j].item() - 1) for s in range(S)]
+                ws = [math.exp(-w[b, s, i, j].item()) for s in range(S)]
+                expect = sum(a * c for a, c in zip(ws, hs)) / sum(ws)
+                assert abs(fused[b, 0, i, j].item() - expect) < 1e-12
+                assert all(abs(per_source[b, s, i, j].item() - hs[s]) < 1e-12 for s in range(S))
+    mean, _ = _torch_impl.hypothesis_update(h, masks, w, step, "mean")
+    torch.testing.assert_close(mean, per_source.mean(1, keepdim=True))
+
+
+def test_entropy_float64_definition():
+    b = torch.tensor([0.5, 0.1, 0.9, 0.25, 1e-3], dtype=torch.float64)
+    expect = torch.tensor([-(x * math.log(x) + (1 - x) * math.log(1 - x)) for x in b.tolist()], dtype=torch.float64)
+    torch.testing.assert_close(ops.entropy(b, backend="torch"), expect, rtol=1e-12, atol=1e-12)
+    assert abs(ops.entropy(torch.tensor([0.5], dtype=torch.float64)).item() - math.log(2)) < 1e-12
+    # saturated masks stay finite (clamped), value and gradient
+    x = torch.tensor([0.0, 1.0], dtype=torch.float64, requires_grad=True)
+    e = ops.entropy(x, backend="torch")
+    e.sum().backward()
+    assert torch.isfinite(e).all() and torch.isfinite(x.grad).all() and (e < 1e-4).all()
+
+
+# ------------------------------------------------------------------------ epipolar sampling
+def test_epipolar_samples_hit_true_correspondence_on_a_plane():
+    """Analytic plane z_world = 3 + 0.2 x: the centre tap at the true depth is the true match."""
+    H, W = 24, 32
+    K, ref, srcs = small_rig(2, H, W, f=30.0, baseline=0.3)
+    Rr, tr = ref
+    # reference pixel rays and their exact intersection with the plane (float64, numpy)
+    jj, ii = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    rays_cam = np.stack([jj, ii, np.ones_like(jj)], -1) @ np.linalg.inv(K).T  # z = 1
+    C = -Rr.T @ tr
+    rays_w = rays_cam @ Rr  # R^T applied to each row
+    n, c0 = np.array([-0.2, 0.0, 1.0]), 3.0  # plane n.X = c0
+    lam = (c0 - C @ n) / (rays_w @ n)
+    Xw = C + lam[..., None] * rays_w
+    depth = (Xw @ Rr.T + tr)[..., 2]
+    cams = rig_cameras(K, ref, srcs, torch.float64)
+    for s, (Rs, ts) in enumerate(srcs):
+        Xs = Xw @ Rs.T + ts
+        true_uv = (Xs @ K.T)[..., :2] / (Xs @ K.T)[..., 2:]
+        inv = torch.tensor(1.0 / depth)[None, None]
+        pts, front = epipolar_sample_points(inv, torch.linalg.inv(cams.K_ref), cams.K_src[:, s], cams.R[:, s], cams.t[:, s])
+        pts = pts[0].numpy()
+        assert front.all()
+        np.testing.assert_allclose(pts[:, :, 12], true_uv, atol=1e-8)
+        steps = np.diff(pts, axis=2)
+        np.testing.assert_allclose(np.linalg.norm(steps, axis=-1), 1.0, atol=1e-9)  # one pixel apart
+        np.testing.assert_allclose(steps, steps[:, :, :1].repeat(24, 2), atol=1e-9)  # collinear, same direction
+        # the direction is the epipolar line's: the projection at another depth lies on it
+        X2 = (rays_cam * (depth * 1.7)[..., None]) @ Rr  # same ray, other depth, world frame
+        X2 = X2 + C
+        x2 = (X2 @ Rs.T + ts) @ K.T
+        uv2 = x2[..., :2] / x2[..., 2:]
+        d = uv2 - true_uv
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        np.testing.assert_allclose(d, steps[:, :, 0], atol=1e-6)  # farther depth = positive direction
+
+
+def naive_deform_conv(src, inv_depth, K_ref, K_src, R, t, weight, bias):
+    """Per-pixel float64 loop: back-project, project, 25 bilinear taps on the epipolar line."""
+    N, C, Hs, Ws = src.shape
+    _, _, H, W = inv_depth.shape
+    out = np.zeros((N, weight.shape[0], H, W))
+    for n in range(N):
+        Ki = np.linalg.inv(K_ref[n])
+        for i in range(H):
+            for j in range(W):
+                X = Ki @ np.array([j + 0.5, i + 0.5, 1.0]) / inv_depth[n, 0, i, j]
+                Xs = R[n] @ X + t[n]
+                if Xs[2] <= 0:
+                    out[n, :, i, j] = bias
+                    continue
+                x = K_src[n] @ Xs
+                p = x[:2] / x[2]
+                X2 = R[n] @ (X * 2.0) + t[n]
+                x2 = K_src[n] @ X2
+                u = x2[:2] / x2[2] - p
+                u /= np.linalg.norm(u)
+                acc = bias.copy()
+                for k in range(25):
+                    q = p + (k - 12) * u - 0.5  # to array coordinates
+                    x0, y0 = math.floor(q[0]), math.floor(q[1])
+                    fx, fy = q[0] - x0, q[1] - y0
+                    val = np.zeros(C)
+                    for dy, dx, wgt in ((0, 0, (1 - fx) * (1 - fy)), (0, 1, fx * (1 - fy)), (1, 0, (1 - fx) * fy), (1, 1, fx * fy)):
+                        yy, xx = y0 + dy, x0 + dx
+                        if 0 <= yy < Hs and 0 <= xx < Ws:
+                            val += wgt * src[n, :, yy, xx]
+                    acc += weight[:, :, k] @ val
+                out[n, :, i, j] = acc
+    return out
+
+
+def test_deform_conv_reference_matches_naive_loop_float64():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    H, W, C, Cout = 6, 7, 3, 2
+    K, ref, srcs = small_rig(2, H, W, f=8.0, baseline=0.6)
+    cams = rig_cameras(K, ref, srcs, torch.float64)
+    src = torch.randn(2, C, H, W, dtype=torch.float64)
+    inv = torch.tensor(rng.uniform(0.05, 1.5, (2, 1, H, W)))
+    # one pixel whose hypothesis lies behind source 0: a huge depth along a ray that exits behind
+    weight = torch.randn(Cout, C, 25, dtype=torch.float64)
+    bias = torch.randn(Cout, dtype=torch.float64)
+    Kr = cams.K_ref.expand(2, 3, 3)
+    got = _torch_impl.epipolar_deform_conv(src, inv, torch.linalg.inv(Kr), cams.K_src[0], cams.R[0], cams.t[0], weight, bias)
+    want = naive_deform_conv(src.numpy(), inv.numpy(), Kr.numpy(), cams.K_src[0].numpy(), cams.R[0].numpy(),
+                             cams.t[0].numpy(), weight.numpy(), bias.numpy())
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-9, atol=1e-9)
+
+
+def test_deform_conv_zero_behind_camera():
+    """A source camera looking away: every sample is behind it, so only the bias remains."""
+    H, W = 4, 4
+    K = torch.tensor([[4.0, 0, 2], [0, 4.0, 2], [0, 0, 1]], dtype=torch.float64)
+    R = torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=torch.float64))  # rotated 180° about y
+    t = torch.zeros(3, dtype=torch.float64)
+    src = torch.randn(1, 2, H, W, dtype=torch.float64)
+    weight = torch.randn(3, 2, 25, dtype=torch.float64)
+    bias = torch.randn(3, dtype=torch.float64)
+    out = _torch_impl.epipolar_deform_conv(src, torch.ones(1, 1, H, W, dtype=torch.float64), torch.linalg.inv(K)[None],
+                                           K[None], R[None], t[None], weight, bias)
+    torch.testing.assert_close(out, bias.view(1, 3, 1, 1).expand_as(out))
+
+
+# --------------------------------------------------------------------- layer-table conformance
+def conv_io(module):
+    conv = module[0] if isinstance(module, torch.nn.Sequential) else module
+    if hasattr(conv, "in_channels"):
+        return conv.in_channels, conv.out_channels
+    return conv.weight.shape[1], conv.weight.shape[0]  # deformable: [Cout, C, 25]
+
+
+def test_dnet_layer_table():
+    model = IBMVS()
+    Fs = model.cfg.features
+    for l, dnet in enumerate(model.dnets):
+        f = Fs[l]
+        table = {
+            "conv1": (f, f), "dconv1": (f, f), "conv2": (2 * f, 2 * f), "sc1": (2 * f, 2 * f),
+            "conv3": (f, f), "dconv2": (f, f), "conv4": (2 * f, 2 * f), "conv5": (4 * f, 4 * f),
+            "sc2": (4 * f, 4 * f), "conv6": (f, f), "dconv3": (f, f), "conv7": (2 * f, 2 * f),
+            "conv8": (6 * f, 6 * f), "conv9": (6 * f, 6 * f), "conv10": (6 * f, 6 * f), "uconv1": (6 * f, 6 * f),
+            "conv11": (10 * f, 4 * f), "conv12": (4 * f, 4 * f), "uconv2": (4 * f, 4 * f), "fo": (6 * f, 4 * f),
+            "mask": (4 * f, 1),
+        }
+        if l > 0:
+            table["conv_pr"] = (4 * f + 4 * Fs[l - 1], 4 * f)
+        else:
+            assert dnet.conv_pr is None
+        for name, io in table.items():
+            assert conv_io(getattr(dnet, name)) == io, (l, name)
+        assert dnet.dconv1.weight.shape[-1] == 25
+        assert dnet.mask.bias is None and dnet.uconv1[0].bias is None and dnet.uconv2[0].bias is None
+        assert dnet.uconv1[0].kernel_size == (4, 4) and dnet.uconv1[0].stride == (2, 2)
+        assert dnet.sc1[0].stride == (2, 2) and dnet.sc2[0].stride == (2, 2)
+
+
+def test_wnet_layer_table():
+    model = IBMVS()
+    Fs = model.cfg.features
+    for l, wnet in enumerate(model.wnets):
+        f = Fs[l]
+        if l == 0:
+            assert conv_io(wnet.conv1) == (1, 2 * f)
+        else:
+            assert conv_io(wnet.conv0) == (1, f)
+            assert conv_io(wnet.conv_pr) == (Fs[l - 1] // 2, f)
+            assert conv_io(wnet.conv1) == (2 * f, 2 * f)
+        assert conv_io(wnet.conv2) == (2 * f, 2 * f)
+        assert conv_io(wnet.conv3) == (2 * f, f)
+        assert conv_io(wnet.fo) == (f, f // 2)
+        assert conv_io(wnet.out) == (f // 2, 1) and wnet.out.bias is None
+
+
+def test_fpn_channels():
+    feats = IBMVS().encode(torch.rand(1, 3, 32, 32))
+    assert [tuple(x.shape[1:]) for x in feats.levels] == [(32, 8, 8), (16, 16, 16), (8, 32, 32)]
+
+
+# ----------------------------------------------------------------------------- gradients
+def test_gradients_reach_dnet_and_wnet_but_not_the_hypothesis():
+    torch.manual_seed(0)
+    model = IBMVS().train()
+    K, ref, srcs = small_rig(2, 32, 32)
+    cams = rig_cameras(K, ref, srcs)
+    feats = model.encode(torch.rand(3, 3, 32, 32))
+    from ibmvs.model import Features
+
+    ctx = model.prepare(Features([x[:1] for x in feats.levels]), Features([x[1:] for x in feats.levels]), cams)
+    H = torch.full((1, 1, 32, 32), 0.5, requires_grad=True)
+    levels = model.decide(ctx, H)
+    loss = sum(lv.masks.mean() + ops.fuse_masks(lv.masks, lv.weights_logit).mean() for lv in levels)
+    loss.backward()
+    assert H.grad is None
+    for name, p in model.named_parameters():
+        if name.startswith(("dnets", "wnets", "fpn.stage")):
+            assert p.grad is not None and torch.isfinite(p.grad).all(), name
+    assert model.dnets[2].dconv1.weight.grad.abs().sum() > 0
+    assert model.wnets[2].out.weight.grad.abs().sum() > 0
+    assert model.wnets[1].conv_pr[0].weight.grad.abs().sum() > 0
+
+
+# ----------------------------------------------------------------------------- checkpoints
+def test_checkpoint_round_trip(tmp_path):
+    model = IBMVS(ModelConfig(fusion="mean", iterations=7))
+    save_checkpoint(tmp_path / "m.pt", model, step=3)
+    loaded = load_model(tmp_path / "m.pt")
+    assert loaded.cfg == model.cfg
+    for (k, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        torch.testing.assert_close(a, b, msg=k)
+    payload = torch.load(tmp_path / "m.pt", weights_only=True)
+    assert payload["version"] == 1 and payload["step"] == 3
+
+
+def test_checkpoint_rejects_garbage(tmp_path):
+    from ibmvs.errors import InputError
+
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint at all")
+    with pytest.raises(InputError, match="bad.pt"):
+        load_model(bad)
+    with pytest.raises(InputError, match="not found"):
+        load_model(tmp_path / "missing.pt")

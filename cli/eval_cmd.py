@@ -9,7 +9,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from pathlib import Path
 
 import click
 
@@ -106,8 +105,7 @@ def depth(pred_dir, gt_dir, kind, thresholds, resize, as_json):
 
 
 def _read_cloud(path: str):
-    if not Path(path).is_file():
-        raise InputError(f"{path}: file does not exist")
+    """``[N, 3]`` points of a PLY file (InputError / FormatError for a missing or bad file)."""
     from ibmvs.io.ply import read_point_cloud
 
     return read_point_cloud(path)["xyz"]

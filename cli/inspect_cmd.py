@@ -68,7 +68,8 @@ def build_report(scene: Scene, config: ViewSelectionConfig, depth_range=None) ->
             "name": v.name,
             "camera_id": int(v.camera.id),
             "num_points2D": int(v.num_points2D),
-            "num_observations": int(len(v.point_indices)),
+            "num_observations": int(v.num_observations),
+            "num_points3D": int(len(v.point_indices)),
             "depth_range": None,
             "depth_range_origin": None,
             "sources": [],
@@ -111,7 +112,7 @@ def format_report(report: dict) -> str:
     for im in report["images"]:
         lines.append(
             f"  {im['id']}: {im['name']}  camera {im['camera_id']}  "
-            f"{im['num_observations']} observations ({im['num_points2D']} 2D points)"
+            f"{im['num_observations']} observations of {im['num_points3D']} points ({im['num_points2D']} 2D points)"
         )
     lines.append("")
     lines.append(f"points: {report['num_points']}")

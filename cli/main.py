@@ -31,6 +31,16 @@ class LazyGroup(click.Group):
     def list_commands(self, ctx):
         return sorted(name for name, mod in SUBCOMMANDS.items() if importlib.util.find_spec(mod) is not None)
 
+    def invoke(self, ctx):
+        """Runs the subcommand; bad input (IbmvsError) becomes one line on stderr and exit code 2."""
+        try:
+            return super().invoke(ctx)
+        except IbmvsError as exc:
+            if (ctx.obj or {}).get("debug"):
+                raise
+            click.echo(f"error: {exc}", err=True)
+            ctx.exit(2)
+
     def get_command(self, ctx, name):
         mod = SUBCOMMANDS.get(name)
         if mod is None or importlib.util.find_spec(mod) is None:
@@ -52,7 +62,7 @@ def main(argv=None):
     """Console entry point: runs the group and turns IbmvsError into a one-line error."""
     debug = "--debug" in (sys.argv[1:] if argv is None else argv)
     try:
-        cli.main(args=argv, prog_name="ibmvs", standalone_mode=False)
+        rc = cli.main(args=argv, prog_name="ibmvs", standalone_mode=False)
     except click.exceptions.Abort:
         click.echo("Aborted.", err=True)
         sys.exit(130)
@@ -67,7 +77,7 @@ def main(argv=None):
     except KeyboardInterrupt:
         click.echo("interrupted", err=True)
         sys.exit(130)
-    sys.exit(0)
+    sys.exit(rc if isinstance(rc, int) else 0)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ import numpy as np
 
 from ibmvs.errors import InputError
 from ibmvs.io.camera_models import has_distortion, is_perspective, split_params
-from ibmvs.io.colmap import CAMERA_MODELS, Camera, SparseModel, read_model
+from ibmvs.io.colmap import CAMERA_MODELS, Camera, SparseModel, find_model_dir, read_model
 from ibmvs.io.images import image_size, resolve_image_path
 
 #: Allowed deviation of a quaternion's norm from 1 (COLMAP normalises; we report it).
@@ -79,9 +79,12 @@ class View:
     t: np.ndarray
     """``[3]`` float64 translation."""
     point_indices: np.ndarray
-    """``[M]`` int64 sorted indices into :attr:`Scene.points` of the points this view observes."""
+    """``[M]`` int64 sorted, unique indices into :attr:`Scene.points` of the points this view
+    observes (from the image's point3D ids and the points' tracks; each point once)."""
     num_points2D: int = 0
     """Number of 2D keypoints of the image in the model (with or without a 3D point)."""
+    num_observations: int = 0
+    """Number of 2D keypoints with a 3D point (a point seen twice counts twice; see ``point_indices``)."""
     needs_undistortion: bool = False
     """True for a perspective camera with non-zero distortion: undistort before using ``K``."""
 
@@ -163,8 +166,6 @@ class Scene:
             InputError / FormatError: unreadable model, or (``strict``) an invalid scene.
         """
         sparse_dir = Path(sparse_dir)
-        if not sparse_dir.is_dir():
-            raise InputError(f"{sparse_dir}: sparse model folder not found")
         model = read_model(sparse_dir)
         if image_dir is None and check_images:
             image_dir = find_image_dir(sparse_dir)
@@ -198,10 +199,11 @@ class Scene:
                     width=int(cam.width),
                     height=int(cam.height),
                     K=_safe_K(cam),
-                    R=np.asarray(img.rotation(), np.float64) if np.linalg.norm(img.qvec) > 0 else np.full((3, 3), np.nan),
+                    R=_rotation(img),
                     t=np.asarray(img.tvec, np.float64).reshape(3).copy(),
                     point_indices=np.array(sorted(observed[img.id]), np.int64),
                     num_points2D=int(len(img.point3D_ids)),
+                    num_observations=int((np.asarray(img.point3D_ids).reshape(-1) >= 0).sum()),
                     needs_undistortion=_needs_undistortion(cam),
                 )
             )
@@ -216,6 +218,13 @@ def find_image_dir(sparse_dir: str | Path) -> Path | None:
         if candidate.is_dir():
             return candidate
     return None
+
+
+def _rotation(img) -> np.ndarray:
+    """``[3, 3]`` rotation of the (normalised) quaternion; NaN for a zero or non-finite one."""
+    if not np.linalg.norm(img.qvec) > 0:
+        return np.full((3, 3), np.nan)
+    return np.asarray(img.rotation(), np.float64)
 
 
 def _image_path(image_dir: Path | None, name: str) -> Path | None:
@@ -249,25 +258,72 @@ def _escapes(name: str) -> bool:
 
 
 def _model_files(sparse_dir: str | Path | None) -> dict[str, str | None]:
-    """Names of the model's cameras/images/points3D files, for the messages."""
+    """Paths of the model's cameras/images/points3D files, for the messages."""
     names = {"cameras": None, "images": None, "points3D": None}
     if sparse_dir is None:
         return names
-    d = Path(sparse_dir)
-    if not (d / "cameras.bin").exists() and not (d / "cameras.txt").exists() and (d / "0").is_dir():
-        d = d / "0"
-    ext = ".bin" if all((d / f"{k}.bin").exists() for k in names) else ".txt"
-    return {k: str(d / f"{k}{ext}") for k in names}
+    try:
+        folder, ext = find_model_dir(sparse_dir)
+    except InputError:
+        return names
+    return {k: str(folder / f"{k}{ext}") for k in names}
 
 
-def validate(model: SparseModel, image_dir: str | Path | None = None, sparse_dir: str | Path | None = None) -> list[Problem]:
+def _camera_problems(cam: Camera, file: str | None) -> list[Problem]:
+    where = f"camera {cam.id} ({cam.model})"
+    if cam.model not in CAMERA_MODELS:
+        return [Problem("error", f"{where}: unknown camera model", file)]
+    out = []
+
+    def add(message):
+        out.append(Problem("error", f"{where}: {message}", file))
+
+    params = np.asarray(cam.params, np.float64).reshape(-1).tolist()
+    names = CAMERA_MODELS[cam.model][1]
+    if not is_perspective(cam.model):
+        add(f"unsupported camera model {cam.model} (not a perspective model); "
+            "undistort the images with `colmap image_undistorter` first")
+    if len(params) != len(names):
+        add(f"{len(params)} parameters, the model has {len(names)}")
+    bad = [f"{n}={v}" for n, v in zip(names, params) if not math.isfinite(v)]
+    if bad:
+        add(f"non-finite parameters {', '.join(bad)}")
+    if int(cam.width) <= 0 or int(cam.height) <= 0:
+        add(f"invalid size {cam.width}x{cam.height}")
+    focal = [(n, v) for n, v in zip(names, params) if n in ("f", "fx", "fy")]
+    if any(math.isfinite(v) and v <= 0 for _, v in focal):
+        add(f"focal length must be > 0, got {', '.join(f'{n}={v}' for n, v in focal)}")
+    return out
+
+
+def _image_file_problems(img, cam: Camera | None, image_dir: Path | None, file: str | None) -> list[Problem]:
+    if image_dir is None:  # no folder to look in: only the name itself can be checked
+        if _escapes(img.name):
+            return [Problem("error", f"id {img.id}: image name escapes the image folder", file, img.name)]
+        return []
+    try:
+        path = resolve_image_path(image_dir, img.name)
+        if cam is None:
+            return []
+        w, h = image_size(path)
+    except InputError as exc:  # missing, unreadable, or a name escaping the folder
+        return [Problem("error", str(exc), None, img.name)]
+    if (int(w), int(h)) != (int(cam.width), int(cam.height)):
+        msg = f"image is {w}x{h}, its camera {cam.id} is {cam.width}x{cam.height}"
+        return [Problem("error", msg, str(path), img.name)]
+    return []
+
+
+def validate(
+    model: SparseModel, image_dir: str | Path | None = None, sparse_dir: str | Path | None = None
+) -> list[Problem]:
     """Every problem of a sparse model (and of its images when ``image_dir`` is given).
 
     Errors: unsupported (non-perspective) camera models, non-positive sizes or focal lengths,
     NaN/inf camera parameters, poses or points, non-unit quaternions (``| |q| - 1 | > 1e-6``),
     images referring to a missing camera, image names escaping the image folder, images missing
-    on disk, unreadable or of a size other than their camera's. Warnings: images without
-    observed 3D points, observations of unknown 3D points.
+    on disk, unreadable or of a size other than their camera's (read from the file header).
+    Warnings: images without observed 3D points, observations of 3D points not in the model.
 
     Args:
         model: the sparse model.
@@ -278,76 +334,40 @@ def validate(model: SparseModel, image_dir: str | Path | None = None, sparse_dir
     """
     files = _model_files(sparse_dir)
     problems: list[Problem] = []
-
-    def add(severity, message, file=None, image=None):
-        problems.append(Problem(severity, message, file, image))
-
     for cam in model.cameras.values():
-        where = f"camera {cam.id} ({cam.model})"
-        params = np.asarray(cam.params, np.float64).reshape(-1)
-        names = CAMERA_MODELS.get(cam.model, (None, ()))[1]
-        if cam.model not in CAMERA_MODELS:
-            add("error", f"{where}: unknown camera model", files["cameras"])
-            continue
-        if not is_perspective(cam.model):
-            add("error", f"{where}: unsupported camera model {cam.model} (not a perspective model); "
-                "undistort the images with `colmap image_undistorter` first", files["cameras"])
-        if len(params) != len(names):
-            add("error", f"{where}: {len(params)} parameters, the model has {len(names)}", files["cameras"])
-        bad = [f"{n}={v}" for n, v in zip(names, params.tolist()) if not math.isfinite(v)]
-        if bad:
-            add("error", f"{where}: non-finite parameters {', '.join(bad)}", files["cameras"])
-        if int(cam.width) <= 0 or int(cam.height) <= 0:
-            add("error", f"{where}: invalid size {cam.width}x{cam.height}", files["cameras"])
-        focal = [(n, v) for n, v in zip(names, params.tolist()) if n in ("f", "fx", "fy")]
-        if any(math.isfinite(v) and v <= 0 for _, v in focal):
-            add("error", f"{where}: focal length must be > 0, got {', '.join(f'{n}={v}' for n, v in focal)}", files["cameras"])
+        problems += _camera_problems(cam, files["cameras"])
 
     if not model.images:
-        add("error", "the model has no registered images", files["images"])
+        problems.append(Problem("error", "the model has no registered images", files["images"]))
     image_dir = Path(image_dir) if image_dir is not None else None
     point_ids = set(model.points3D)
     tracked_images = {int(i) for p in model.points3D.values() for i in np.asarray(p.image_ids).reshape(-1).tolist()}
     for img in model.images.values():
-        where = f"image {img.id}"
+
+        def add(severity, message):
+            problems.append(Problem(severity, f"id {img.id}: {message}", files["images"], img.name))
+
         q = np.asarray(img.qvec, np.float64).reshape(-1)
         t = np.asarray(img.tvec, np.float64).reshape(-1)
+        norm = float(np.linalg.norm(q))
         if not np.isfinite(q).all() or not np.isfinite(t).all():
-            add("error", f"{where}: non-finite pose q={q.tolist()} t={t.tolist()}", files["images"], img.name)
-        elif abs(float(np.linalg.norm(q)) - 1.0) > QUATERNION_NORM_TOL:
-            add("error", f"{where}: quaternion norm {np.linalg.norm(q):.9g} is not 1 (tolerance {QUATERNION_NORM_TOL:g})", files["images"], img.name)
+            add("error", f"non-finite pose q={q.tolist()} t={t.tolist()}")
+        elif abs(norm - 1.0) > QUATERNION_NORM_TOL:
+            add("error", f"quaternion norm {norm:.9g} is not 1 (tolerance {QUATERNION_NORM_TOL:g})")
         cam = model.cameras.get(img.camera_id)
         if cam is None:
-            add("error", f"{where}: refers to camera {img.camera_id}, which is not in the model", files["images"], img.name)
+            add("error", f"refers to camera {img.camera_id}, which is not in the model")
         pids = np.asarray(img.point3D_ids, np.int64).reshape(-1)
-        pids = pids[pids >= 0]
-        known = [int(p) in point_ids for p in pids.tolist()]
-        if not any(known) and img.id not in tracked_images:
-            add("warning", f"{where}: no observed 3D points (its depth range must come from its neighbours)", files["images"], img.name)
-        if len(known) - sum(known):
-            add("warning", f"{where}: {len(known) - sum(known)} observations of 3D points that are not in the model", files["images"], img.name)
-        # image file
-        if image_dir is None:
-            if _escapes(img.name):
-                add("error", f"{where}: image name escapes the image folder", files["images"], img.name)
-            continue
-        try:
-            path = resolve_image_path(image_dir, img.name)
-        except InputError as exc:
-            add("error", str(exc), None, img.name)
-            continue
-        if cam is None:
-            continue
-        try:
-            w, h = image_size(path)
-        except InputError as exc:
-            add("error", str(exc), None, img.name)
-            continue
-        if (int(w), int(h)) != (int(cam.width), int(cam.height)):
-            add("error", f"{path}: image is {w}x{h}, its camera {cam.id} is {cam.width}x{cam.height}", None, img.name)
+        unknown = sum(int(p) not in point_ids for p in pids[pids >= 0].tolist())
+        if unknown == len(pids[pids >= 0]) and img.id not in tracked_images:
+            add("warning", "no observed 3D points (its depth range must come from its neighbours)")
+        if unknown:
+            add("warning", f"{unknown} observations of 3D points that are not in the model")
+        problems += _image_file_problems(img, cam, image_dir, files["images"])
 
     bad_points = [pid for pid, p in model.points3D.items() if not np.isfinite(np.asarray(p.xyz, np.float64)).all()]
     if bad_points:
         shown = ", ".join(str(p) for p in bad_points[:5]) + (" ..." if len(bad_points) > 5 else "")
-        add("error", f"{len(bad_points)} points with non-finite coordinates (ids {shown})", files["points3D"])
+        msg = f"{len(bad_points)} points with non-finite coordinates (ids {shown})"
+        problems.append(Problem("error", msg, files["points3D"]))
     return problems

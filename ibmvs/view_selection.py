@@ -7,6 +7,8 @@
   of the camera, ``[m_lo * percentile(1), m_hi * percentile(99)]`` with ``m = (0.75, 1.25)``.
   Percentiles use linear interpolation between order statistics (``numpy.percentile``'s default);
   COLMAP takes the nearest order statistic below, which differs by less than one sample.
+  Each sparse point counts once per view (COLMAP counts a point that an image observes through
+  two keypoints twice; on lund_door the ranges differ by less than 0.1 %).
 
 Everything here is plain numpy on float64 arrays; :func:`plan_views` runs the whole step on a
 :class:`ibmvs.scene.Scene`.
@@ -66,7 +68,9 @@ class ViewSelectionConfig:
             raise IbmvsError(f"view selection: percentiles must satisfy 0 <= low < high <= 100, got {self.percentiles}")
         m_lo, m_hi = self.margins
         if not (math.isfinite(m_lo) and math.isfinite(m_hi) and 0.0 < m_lo <= 1.0 <= m_hi and m_lo < m_hi):
-            raise IbmvsError(f"view selection: margins must satisfy 0 < low <= 1 <= high, low < high, got {self.margins}")
+            raise IbmvsError(
+                f"view selection: margins must satisfy 0 < low <= 1 <= high and low < high, got {self.margins}"
+            )
         if isinstance(self.min_points, bool) or not isinstance(self.min_points, int) or self.min_points < 1:
             raise IbmvsError(f"view selection: min_points must be an integer >= 1, got {self.min_points!r}")
         if not 0.0 < self.min_depth_ratio < 1.0:
@@ -218,7 +222,9 @@ class DepthRanges:
 def _clamp(d_min: float, d_max: float, cfg: ViewSelectionConfig, name: str, warnings: list[str]) -> float:
     floor = cfg.min_depth_ratio * d_max
     if d_min < floor:
-        warnings.append(f"{name}: depth_min {d_min:.6g} is below {cfg.min_depth_ratio:g} x depth_max; clamped to {floor:.6g}")
+        warnings.append(
+            f"{name}: depth_min {d_min:.6g} is below {cfg.min_depth_ratio:g} x depth_max; clamped to {floor:.6g}"
+        )
         return floor
     return d_min
 
@@ -279,7 +285,7 @@ def depth_ranges(
                 ranges[i] = (d_min, d_max)
                 origins[i] = "points"
             else:  # degenerate (e.g. under/overflowing depths): treat like a view without points
-                warnings.append(f"{names[i]}: degenerate depth range [{d_min:.6g}, {d_max:.6g}] from the points ignored")
+                warnings.append(f"{names[i]}: degenerate depth range [{d_min:.6g}, {d_max:.6g}] ignored")
     for i in range(n):
         if origins[i] == "points":
             continue

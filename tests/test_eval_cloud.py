@@ -227,10 +227,18 @@ def test_cli_json(tmp_path):
 
 @pytest.mark.parametrize(
     "extra",
-    [["--tol", "abc"], ["--tol", "0.01,-2"], ["--voxel", "-1"], ["--gt", "/nonexistent/gt.ply"]],
+    [
+        ["--tol", "abc"],
+        ["--tol", "0.01,-2"],
+        ["--voxel", "-1"],
+        ["--gt", "/nonexistent/gt.ply"],
+        ["--gt", "GARBAGE"],
+    ],
 )
 def test_cli_bad_input_exit_2(tmp_path, extra):
     write_ply(tmp_path / "a.ply", plane_grid())
+    (tmp_path / "garbage.ply").write_bytes(b"ply\nformat nonsense\n\x00\x01")
+    extra = [str(tmp_path / "garbage.ply") if x == "GARBAGE" else x for x in extra]
     args = ["eval", "cloud", "--cloud", str(tmp_path / "a.ply"), "--gt", str(tmp_path / "a.ply")]
     proc = subprocess.run([sys.executable, "-m", "ibmvs_cli"] + args + extra, capture_output=True, text=True)
     assert proc.returncode == 2

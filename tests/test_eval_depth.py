@@ -187,7 +187,7 @@ def test_dirs_colmap_workspace_and_resize(tmp_path):
     assert res["resized"] == ["a"] and res["views"]["a"]["abs_rel"] == 0.0
     with pytest.raises(InputError, match="resize refused"):
         evaluate_depth_dirs(ws, gt_dir, resize="refuse")
-    np.save(gt_dir / "a.npy", np.ones((6, 12)))  # other aspect ratio
+    np.save(gt_dir / "a.npy", np.ones((6, 16)))  # other aspect ratio
     with pytest.raises(InputError, match="aspect"):
         evaluate_depth_dirs(ws, gt_dir)
 
@@ -196,8 +196,14 @@ def test_dirs_bad_input(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     a.mkdir()
     b.mkdir()
-    with pytest.raises(InputError, match="no depth map"):
+    with pytest.raises(InputError, match="no depth maps found"):
         evaluate_depth_dirs(a, b)
+    np.save(a / "x.npy", np.ones((2, 2)))
+    np.save(b / "y.npy", np.ones((2, 2)))
+    with pytest.raises(InputError, match="no depth map whose view matches"):
+        evaluate_depth_dirs(a, b)
+    (a / "x.npy").unlink()
+    (b / "y.npy").unlink()
     with pytest.raises(InputError, match="does not exist"):
         evaluate_depth_dirs(tmp_path / "nope", b)
     (a / "v.npy").write_bytes(b"garbage")

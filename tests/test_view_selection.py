@@ -21,12 +21,12 @@ def ring_centers(angles_deg, radius=10.0):
     return np.stack([radius * np.cos(a), radius * np.sin(a), np.zeros_like(a)], axis=1)
 
 
-def brute_force_scores(centers, points, observations, theta0=5.0, sigma1=1.0, sigma2=10.0):
-    """Plain-Python float64 reference of the MVSNet score."""
+def brute_force_scores(centers, points, observations, theta0=5.0, sigma1=1.0, sigma2=10.0, rows=None):
+    """Plain-Python float64 reference of the MVSNet score (only ``rows`` if given)."""
     n = len(centers)
     seen = [set(int(k) for k in o) for o in observations]
     out = np.zeros((n, n))
-    for i in range(n):
+    for i in range(n) if rows is None else rows:
         for j in range(n):
             if i == j:
                 continue

@@ -20,8 +20,8 @@ Predicted and ground-truth maps of different sizes: by default the prediction is
 ground-truth size by nearest neighbour, sampling for each ground-truth pixel centre
 ``(j + 0.5, i + 0.5)`` the prediction pixel that contains the same point in normalised image
 coordinates (the pixel convention of :mod:`ibmvs.geometry`). This matches maps that COLMAP
-(``max_image_size``) or our pipeline computed at a lower resolution. Sizes whose aspect ratios
-differ by more than rounding are refused with an :class:`~ibmvs.errors.InputError`, as is any size
+(``max_image_size``) or our pipeline computed at a lower resolution. Sizes that no single scale
+factor explains (each side within one pixel of rounding) are refused with an :class:`~ibmvs.errors.InputError`, as is any size
 mismatch when ``resize="refuse"``.
 """
 from __future__ import annotations
@@ -186,15 +186,21 @@ def resize_nearest(depth: np.ndarray, height: int, width: int) -> np.ndarray:
     return depth[rows[:, None], cols[None, :]]
 
 
+def _same_aspect(h: int, w: int, ref_h: int, ref_w: int) -> bool:
+    """Whether ``h x w`` can be ``ref_h x ref_w`` scaled by one factor, each side rounded or
+    truncated to whole pixels (within one pixel)."""
+    lo = max((h - 1) / ref_h, (w - 1) / ref_w)
+    hi = min((h + 1) / ref_h, (w + 1) / ref_w)
+    return lo <= hi
+
+
 def _match_size(pred: np.ndarray, gt_shape, resize: str, name: str) -> np.ndarray:
     (hp, wp), (hg, wg) = pred.shape[:2], gt_shape[:2]
     if (hp, wp) == (hg, wg):
         return pred
     if resize == "refuse":
         raise InputError(f"view {name}: prediction is {wp}x{hp} but ground truth is {wg}x{hg} (resize refused)")
-    sx, sy = wg / wp, hg / hp
-    # Each side of a rescaled map is rounded to whole pixels: allow that much aspect change.
-    if abs(sx / sy - 1.0) > 2.0 / min(hp, wp, hg, wg):
+    if not (_same_aspect(hp, wp, hg, wg) or _same_aspect(hg, wg, hp, wp)):
         raise InputError(
             f"view {name}: prediction {wp}x{hp} and ground truth {wg}x{hg} have different aspect ratios"
         )
@@ -304,6 +310,10 @@ def evaluate_depth_dirs(
     ts = _check_thresholds(cfg.thresholds)
     preds = _list_maps(pred_dir, kind, "prediction")
     gts = _list_maps(gt_dir, kind, "ground-truth")
+    for found, folder in ((preds, pred_dir), (gts, gt_dir)):
+        if not found:
+            endings = ", ".join((_COLMAP_SUFFIXES[kind],) + _OTHER_SUFFIXES)
+            raise InputError(f"{folder}: no depth maps found (looked for {endings}; see --kind)")
     common = sorted(set(preds) & set(gts))
     if not common:
         raise InputError(

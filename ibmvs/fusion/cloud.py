@@ -102,7 +102,7 @@ def fuse_point_cloud(
         X_cam = rays * d[:, None]
         xyz.append(((X_cam - t64[r].numpy()) @ R64[r].numpy()).astype(np.float32))
 
-        n_cam = normals_from_depth(_as_float(depths[r]), K64[r], max_angle_deg=cfg.normal_max_angle_deg)
+        n_cam = normals_from_depth(_as_float(depths[r]), K64[r], max_angle_deg=cfg.edge_angle_deg)
         n_cam = n_cam.reshape(-1, 3)[idx].detach().to("cpu", torch.float64).numpy()
         normals.append((n_cam @ R64[r].numpy()).astype(np.float32))  # rows: (R^T n)^T = n^T R
 

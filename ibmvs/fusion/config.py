@@ -58,12 +58,15 @@ class FusionConfig:
     #: ``"inverse_depth"`` (default) interpolates ``1/d`` bilinearly, which is exact on planes
     #: (inverse depth is affine in the pixel coordinates there); ``"depth"`` interpolates ``d``
     #: bilinearly as MVSNet does; ``"nearest"`` takes the pixel the position falls in. Bilinear
-    #: modes need all four taps valid (``d > 0``).
+    #: modes need all four taps valid (``d > 0``) and on one surface (``edge_angle_deg``).
     interpolation: str = "inverse_depth"
-    #: Normals: two neighbouring pixels count as connected (the same surface) unless their depth
-    #: step implies a surface more oblique to the viewing ray than this angle, in degrees; the
-    #: step test is ``|d_a - d_b| / min(d_a, d_b) <= tan(angle) / f``.
-    normal_max_angle_deg: float = 85.0
+    #: Depth edges: two neighbouring pixels lie on one surface unless their depth step implies a
+    #: surface more oblique to the viewing ray than this angle, in degrees
+    #: (``|d_a - d_b| / min(d_a, d_b) > tan(angle) / f``). Normals are not differenced across an
+    #: edge, and a bilinear reading whose taps straddle one is invalid (mixing them would invent
+    #: depths between the two surfaces and keep points floating between them); MVSNet has no
+    #: such test.
+    edge_angle_deg: float = 80.0
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "FusionConfig":
@@ -105,9 +108,9 @@ class FusionConfig:
             raise IbmvsError(f"fusion confidence_threshold must be a finite number or None, got {thr!r}")
         if self.interpolation not in INTERPOLATIONS:
             raise IbmvsError(f"fusion interpolation must be one of {', '.join(INTERPOLATIONS)}, got {self.interpolation!r}")
-        a = self.normal_max_angle_deg
+        a = self.edge_angle_deg
         if not _is_number(a) or not 0 < a < 90:
-            raise IbmvsError(f"fusion normal_max_angle_deg must be in (0, 90), got {a!r}")
+            raise IbmvsError(f"fusion edge_angle_deg must be in (0, 90), got {a!r}")
         return self
 
 

@@ -14,6 +14,7 @@ The pixel is kept when at least ``S_g`` source views agree; its fused depth is t
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import List, Optional, Sequence, Tuple
 
@@ -99,6 +100,10 @@ def _iter_views(depths, K, K_inv, R64, t64, neighbours, cfg, confidences):
     V, H, W = depths.shape
     device, dtype = depths.device, depths.dtype
     uv = pixel_centers(H, W, device=device, dtype=dtype).reshape(1, H * W, 2)
+    # largest relative depth spread of the four bilinear taps on one surface (a step along x plus
+    # one along y, each at most tan(edge_angle) / f)
+    tan = math.tan(math.radians(cfg.edge_angle_deg))
+    edge_step = [tan * (1.0 / float(k[0, 0]) + 1.0 / float(k[1, 1])) for k in K.cpu()]
     for r in range(V):
         srcs = [int(s) for s in neighbours[r]]
         d_r = depths[r].reshape(-1)
@@ -112,7 +117,7 @@ def _iter_views(depths, K, K_inv, R64, t64, neighbours, cfg, confidences):
 
         zeros = torch.zeros(H * W, dtype=torch.int32, device=device)
         n_vis, n_rep, n_dep, n_agree = zeros.clone(), zeros.clone(), zeros.clone(), zeros.clone()
-        depth_sum = d_r.clone()
+        depth_sum = d_r * 1.001
         agree = torch.zeros((len(srcs), H * W), dtype=torch.bool, device=device)
         pair_counts = torch.zeros(4, dtype=torch.int64, device=device)  # not visible, reproj, depth, agree
         for k, s in enumerate(srcs):
@@ -120,7 +125,7 @@ def _iter_views(depths, K, K_inv, R64, t64, neighbours, cfg, confidences):
             R_rs, t_rs = relative_pose(R64[s], t64[s], R64[r], t64[r])
             R_sr, t_sr, R_rs, t_rs = (a.to(device=device, dtype=dtype).unsqueeze(0) for a in (R_sr, t_sr, R_rs, t_rs))
             uv_s, z_s = project(transform(X_r, R_sr, t_sr), K[s : s + 1])  # step 2
-            d_s, ok_s = sample_depth(depths[s], uv_s[0], cfg.interpolation)  # step 3
+            d_s, ok_s = sample_depth(depths[s], uv_s[0], cfg.interpolation, edge_step[s])  # step 3
             X_back = transform(backproject(uv_s, d_s.unsqueeze(0), K_inv[s : s + 1]), R_rs, t_rs)  # step 4
             uv_back, z_back = project(X_back, K[r : r + 1])
             uv_back, z_back = uv_back[0], z_back[0]
@@ -162,18 +167,23 @@ def _iter_views(depths, K, K_inv, R64, t64, neighbours, cfg, confidences):
                               sources=srcs, diagnostics=diag)
 
 
-def sample_depth(depth: torch.Tensor, uv: torch.Tensor, interpolation: str = "inverse_depth"):
+def sample_depth(depth: torch.Tensor, uv: torch.Tensor, interpolation: str = "inverse_depth",
+                 max_step: Optional[float] = None):
     """Read a depth map at sub-pixel positions.
 
     Positions outside the image (``u`` not in ``[0, W)`` or ``v`` not in ``[0, H)``) are invalid.
     Bilinear modes use the four pixel centres around the position (extrapolating linearly in the
     outer half pixel) and need all four valid; ``"inverse_depth"`` interpolates ``1/d``,
-    ``"depth"`` interpolates ``d``; ``"nearest"`` reads the pixel the position lies in.
+    ``"depth"`` interpolates ``d``; ``"nearest"`` reads the pixel the position lies in. With
+    ``max_step``, four taps that span more than it (``max / min > 1 + max_step``) straddle a depth
+    edge and the reading is invalid: interpolating there would invent depths between the two
+    surfaces, which agree with points floating between them.
 
     Args:
         depth: ``[H, W]``; values ``<= 0`` or non-finite are invalid.
         uv: ``[N, 2]`` pixel coordinates (COLMAP convention: pixel centres at ``j + 0.5``).
         interpolation: ``"inverse_depth"``, ``"depth"`` or ``"nearest"``.
+        max_step: relative depth spread of the taps beyond which they count as an edge.
     Returns:
         ``(d [N], ok [N] bool)``; ``d`` is 0 where not ``ok``.
     """
@@ -204,6 +214,9 @@ def sample_depth(depth: torch.Tensor, uv: torch.Tensor, interpolation: str = "in
         q = (1 - wy) * ((1 - wx) * q00 + wx * q01) + wy * ((1 - wx) * q10 + wx * q11)
         ok = ok & (q > 0)
         d = 1.0 / torch.where(ok, q, torch.ones_like(q)) if interpolation == "inverse_depth" else q
+        if max_step is not None:
+            spread = torch.stack([safe[idx] for idx in taps])
+            ok = ok & (spread.max(0).values <= (1 + max_step) * spread.min(0).values)
     else:
         raise ValueError(f"sample_depth: unknown interpolation {interpolation!r}")
     return torch.where(ok, d, torch.zeros_like(d)), ok

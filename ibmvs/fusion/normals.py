@@ -8,7 +8,7 @@ import torch
 from ibmvs.geometry import backproject, pixel_centers
 
 
-def normals_from_depth(depth: torch.Tensor, K: torch.Tensor, *, max_angle_deg: float = 85.0) -> torch.Tensor:
+def normals_from_depth(depth: torch.Tensor, K: torch.Tensor, *, max_angle_deg: float = 80.0) -> torch.Tensor:
     """Camera-frame unit normals of the surface that a z-depth map describes.
 
     Every pixel is back-projected through its centre; the two tangents are differences of the
@@ -64,7 +64,7 @@ def normals_from_depth(depth: torch.Tensor, K: torch.Tensor, *, max_angle_deg: f
     ok = valid & (norm.squeeze(-1) > 0) & (tx.abs().sum(-1) > 0) & (ty.abs().sum(-1) > 0)
     n = n / norm.clamp_min(torch.finfo(dtype).tiny)
     facing = torch.where((n * X).sum(-1, keepdim=True) > 0, -1.0, 1.0).to(dtype)  # towards the camera
-    n = torch.where(ok.unsqueeze(-1), n * facing, torch.zeros_like(n))
+    n = torch.where(ok.unsqueeze(-1), n * facing, torch.zeros_like(n)) + 0.0  # + 0.0: no negative zeros
     return n if batched else n[0]
 
 

@@ -127,6 +127,7 @@ class SparseModel:
 # ---------------------------------------------------------------------------------------------
 
 _U32_MAX = 2**32 - 1
+_MAX_ID = 2**32 - 2  # COLMAP's camera_t / image_t; 2^32 - 1 is its "invalid id" marker
 _I64_MAX = 2**63 - 1
 _U64 = struct.Struct("<Q")
 _CAMERA_HEAD = struct.Struct("<IiQQ")  # camera_id, model_id, width, height
@@ -343,6 +344,8 @@ def read_cameras_bin(path: str | os.PathLike) -> dict[int, Camera]:
     cameras: dict[int, Camera] = {}
     for i in range(n):
         camera_id, model_id, width, height = cur.unpack(_CAMERA_HEAD, f"camera record {i}")
+        if camera_id > _MAX_ID:
+            raise FormatError(path, f"camera record {i}: camera id {camera_id} is COLMAP's invalid-id marker")
         model = CAMERA_MODEL_NAMES.get(model_id)
         if model is None:
             raise FormatError(path, f"camera {camera_id}: unknown camera model id {model_id}")
@@ -375,7 +378,7 @@ def read_cameras_txt(path: str | os.PathLike) -> dict[int, Camera]:
         parts = line.split()
         if len(parts) < 4:
             raise FormatError(path, f"{where}: expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS...', got {line[:60]!r}")
-        camera_id = _int(parts[0], path, where, "CAMERA_ID", 0, _U32_MAX)
+        camera_id = _int(parts[0], path, where, "CAMERA_ID", 0, _MAX_ID)
         model = parts[1]
         if model not in CAMERA_MODELS:
             raise FormatError(path, f"{where}: unknown camera model {model!r}")
@@ -437,13 +440,15 @@ def read_images_bin(path: str | os.PathLike) -> dict[int, Image]:
     images: dict[int, Image] = {}
     for i in range(n):
         image_id, qw, qx, qy, qz, tx, ty, tz, camera_id = cur.unpack(_IMAGE_HEAD, f"image record {i}")
+        if image_id > _MAX_ID:
+            raise FormatError(path, f"image record {i}: image id {image_id} is COLMAP's invalid-id marker")
         name = cur.cstring(f"the name of image {image_id}")
         (n2d,) = cur.unpack(_U64, f"the number of 2D points of image {image_id}")
         offset = cur.take(n2d * _OBSERVATION, f"the {n2d} 2D points of image {image_id}")
         xys = np.frombuffer(cur.data, "<f8", 3 * n2d, offset).reshape(n2d, 3)[:, :2].astype(np.float64)
         ids = np.frombuffer(cur.data, "<u8", 3 * n2d, offset).reshape(n2d, 3)[:, 2].astype(np.int64)
         if n2d and ids.min() < -1:
-            raise FormatError(path, f"image {image_id}: point3D id {ids[ids < -1][0] + 2**64} is out of range")
+            raise FormatError(path, f"image {image_id}: point3D id {int(ids[ids < -1][0]) + 2**64} is out of range")
         if image_id in images:
             raise FormatError(path, f"duplicate image id {image_id}")
         images[image_id] = Image(
@@ -481,7 +486,7 @@ def read_images_txt(path: str | os.PathLike) -> dict[int, Image]:
             raise FormatError(
                 path, f"{where}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME', got {line[:60]!r}"
             )
-        image_id = _int(parts[0], path, where, "IMAGE_ID", 0, _U32_MAX)
+        image_id = _int(parts[0], path, where, "IMAGE_ID", 0, _MAX_ID)
         pose = _floats(parts[1:8], path, where, "pose value")
         camera_id = _int(parts[8], path, where, "CAMERA_ID", 0, _U32_MAX)
         name = parts[9].strip()

@@ -43,6 +43,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from PIL import Image as PILImage
 
 from ibmvs.errors import InputError, UnsupportedCameraError
 from ibmvs.io.atomic import atomic_open, atomic_write_text
@@ -54,6 +55,7 @@ from ibmvs.io.camera_models import (
     split_params,
 )
 from ibmvs.io.colmap import Camera, SparseModel
+from ibmvs.io.images import image_size, load_image, resolve_image_path
 
 #: Version of the cache record; bump when the undistortion output for the same key changes.
 _CACHE_FORMAT = 1
@@ -159,7 +161,8 @@ def undistorted_camera(
     if max_image_size > 0:
         s = min(max_image_size / new_w, max_image_size / new_h)
         if s < 1.0:
-            w2, h2 = int(round(s * new_w)), int(round(s * new_h))
+            # C++ std::round (halves away from zero), not Python's round-half-to-even.
+            w2, h2 = int(np.floor(s * new_w + 0.5)), int(np.floor(s * new_h + 0.5))
             sx, sy = w2 / new_w, h2 / new_h
             new_w, new_h = w2, h2
             fx, fy, cx, cy = fx * sx, fy * sy, cx * sx, cy * sy
@@ -284,23 +287,7 @@ def _cache_is_valid(record_path: Path, key: dict, output: Path) -> bool:
         return False
 
 
-def _check_file_size(path: Path, camera: Camera) -> None:
-    from PIL import Image as PILImage  # noqa: PLC0415 (only needed here and for writing)
-
-    try:
-        with PILImage.open(path) as im:
-            size = im.size
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: cannot read image ({exc})") from None
-    if size != (camera.width, camera.height):
-        raise InputError(
-            f"{path}: image is {size[0]}x{size[1]} but camera {camera.id} is {camera.width}x{camera.height}"
-        )
-
-
 def _write_png(path: Path, image: np.ndarray) -> None:
-    from PIL import Image as PILImage  # noqa: PLC0415
-
     data = np.clip(np.rint(np.asarray(image, dtype=np.float64) * 255.0), 0, 255).astype(np.uint8)
     if data.shape[2] == 1:
         data = data[:, :, 0]
@@ -328,8 +315,6 @@ def undistort_scene_images(
         UnsupportedCameraError: a fisheye / equirectangular camera is used by an image.
         InputError: an image is missing, escapes ``image_dir``, or has the wrong size.
     """
-    from ibmvs.io.images import load_image, resolve_image_path  # noqa: PLC0415 (sibling module)
-
     options = options or UndistortOptions()
     options.validate()
     workspace = Path(workspace_dir)
@@ -362,7 +347,11 @@ def undistort_scene_images(
             continue
         dst.parent.mkdir(parents=True, exist_ok=True)
         if copy_source:
-            _check_file_size(src, camera)
+            width, height = image_size(src)
+            if (width, height) != (camera.width, camera.height):
+                raise InputError(
+                    f"{src}: image is {width}x{height} but camera {camera.id} is {camera.width}x{camera.height}"
+                )
             with open(src, "rb") as fin, atomic_open(dst, "wb") as fout:
                 shutil.copyfileobj(fin, fout)
         else:

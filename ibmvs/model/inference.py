@@ -45,6 +45,7 @@ def estimate_depth(model: IBMVS, ref_image: torch.Tensor, src_images: torch.Tens
     out = model(ref, src, cams, depth_min, depth_max, iterations, return_history)
     out.depth = out.depth[..., :H, :W]
     out.inv_depth = out.inv_depth[..., :H, :W]
+    out.confidence = out.confidence[..., :H, :W]
     return out
 
 

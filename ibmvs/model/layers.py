@@ -7,6 +7,7 @@ import math
 
 import torch
 import torch.nn as nn
+from torch.profiler import record_function
 
 from ibmvs import ops
 from ibmvs.geometry import scale_intrinsics
@@ -66,4 +67,5 @@ class EpipolarDeformConv(nn.Module):
         if torch.is_autocast_enabled(src_feat.device.type):
             dtype = torch.get_autocast_dtype(src_feat.device.type)
             src_feat, weight, bias = src_feat.to(dtype), weight.to(dtype), bias.to(dtype)
-        return ops.epipolar_deform_conv(src_feat, inv_depth, cams.K_ref_inv, cams.K_src, cams.R, cams.t, weight, bias)
+        with record_function("ibmvs.sampling"):
+            return ops.epipolar_deform_conv(src_feat, inv_depth, cams.K_ref_inv, cams.K_src, cams.R, cams.t, weight, bias)

@@ -5,6 +5,7 @@ from dataclasses import dataclass, field
 
 import torch
 import torch.nn as nn
+from torch.profiler import record_function
 
 from ibmvs import ops
 from ibmvs.geometry import inverse_depth_range
@@ -85,7 +86,21 @@ class Iteration:
 class DepthOutput:
     depth: torch.Tensor  # d = 1 / H^T, [B, 1, H, W]
     inv_depth: torch.Tensor  # H^T, [B, 1, H, W]
+    confidence: torch.Tensor  # [B, 1, H, W] in [0, 1], see decisiveness()
     history: list[Iteration] = field(default_factory=list)
+
+
+def decisiveness(level: LevelOutput, fusion: str) -> torch.Tensor:
+    """How sure the fused decision is: ``sum_s W_s |2 B_s - 1| / sum_s W_s`` in [0, 1], ``[B, 1, h, w]``.
+
+    The per-pixel confidence of a depth map is its mean over the iterations ``t < T - 2``: once the
+    step is below the matching precision the masks are expected to sit near 0.5, so the last two
+    iterations say nothing about reliability.
+    """
+    certainty = (2.0 * level.masks.float() - 1.0).abs()
+    if fusion == "mean":
+        return certainty.mean(1, keepdim=True)
+    return (torch.softmax(-level.weights_logit.float(), 1) * certainty).sum(1, keepdim=True)
 
 
 class IBMVS(nn.Module):
@@ -108,7 +123,8 @@ class IBMVS(nn.Module):
         H, W = images.shape[-2:]
         if images.dim() != 4 or images.shape[1] != 3 or H % self.cfg.stride or W % self.cfg.stride:
             raise ValueError(f"images must be [N, 3, H, W] with H, W multiples of {self.cfg.stride}, got {tuple(images.shape)}")
-        return Features(self.fpn(images))
+        with record_function("ibmvs.fpn"):
+            return Features(self.fpn(images))
 
     def prepare(self, ref: Features, src: Features, cams: ViewCameras) -> Context:
         """Reference-only convolutions, source pyramids and per-grid cameras (once per view).
@@ -143,8 +159,10 @@ class IBMVS(nn.Module):
         out, fo_d, fo_w = [], None, None
         for l in range(NUM_LEVELS):
             e = NUM_LEVELS - 1 - l  # downscale exponent of this level's full grid
-            mask, fo_d = self.dnets[l](ctx.ref_terms[l], ctx.src_pyramids[l], h[e:e + 3], ctx.cams[e:e + 3], fo_d)
-            w, fo_w = self.wnets[l](ops.entropy(mask, self.cfg.entropy_eps).to(mask.dtype), fo_w)
+            with record_function(f"ibmvs.dnet{l}"):
+                mask, fo_d = self.dnets[l](ctx.ref_terms[l], ctx.src_pyramids[l], h[e:e + 3], ctx.cams[e:e + 3], fo_d)
+            with record_function(f"ibmvs.wnet{l}"):
+                w, fo_w = self.wnets[l](ops.entropy(mask, self.cfg.entropy_eps).to(mask.dtype), fo_w)
             hl, wl = mask.shape[-2:]
             out.append(LevelOutput(mask.view(B, S, hl, wl), w.view(B, S, hl, wl)))
         return out
@@ -157,17 +175,20 @@ class IBMVS(nn.Module):
         ctx = self.prepare(ref, src, cams)
         D_min, D_max, R = inverse_depth_range(depth_min.float(), depth_max.float())  # R < 0
         H = ((D_max + D_min) / 2).view(-1, 1, 1, 1).expand(ctx.B, 1, *ctx.size).contiguous()  # H^0
-        history = []
+        history, confidence = [], torch.zeros_like(H)
         for t in range(T):
             levels = self.decide(ctx, H)  # B_s^t, w_s^t at all levels
             full = levels[-1]  # the full-resolution level drives the update
+            if t < max(T - 2, 1):
+                confidence += decisiveness(full, self.cfg.fusion) / max(T - 2, 1)
             step = R / 2 ** (t + 1)  # ΔR^t = R / 2^(t+1)
             # Eq. 2: H_s^{t+1} = H^t - ΔR^t (2 B_s^t - 1);  Eq. 3: H^{t+1} = Σ_s W_s H_s / Σ_s W_s
-            H_next, H_s = ops.hypothesis_update(H, full.masks, full.weights_logit, step, self.cfg.fusion)
+            with record_function("ibmvs.update"):
+                H_next, H_s = ops.hypothesis_update(H, full.masks, full.weights_logit, step, self.cfg.fusion)
             if return_history:
                 history.append(Iteration(t, H, levels, H_s))
             H = H_next.detach()  # no back-propagation across iterations
-        return DepthOutput(depth=1.0 / H, inv_depth=H, history=history)
+        return DepthOutput(depth=1.0 / H, inv_depth=H, confidence=confidence, history=history)
 
     def forward(self, ref_images, src_images, cams: ViewCameras, depth_min, depth_max, iterations=None,
                 return_history=False) -> DepthOutput:

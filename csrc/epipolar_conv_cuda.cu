@@ -1,0 +1,347 @@
+// CUDA kernels of the fused epipolar deformable convolution (see epipolar_conv.h).
+//
+// Forward: one thread per reference pixel and block-tile of TILE output channels. The block's
+// weights [K][C][TILE] (float32, float64 for float64) sit in shared memory; the thread computes
+// the geometry once, then per tap the four bilinear corners, reads the C channels (NCHW: the 32
+// threads of a warp cover 32 neighbouring pixels of a row, so their reads of one channel plane
+// fall on a few cache lines) and accumulates TILE outputs in registers. Nothing of size
+// [N, C*K, H, W] is ever written.
+//
+// Backward (persistent blocks, grid-stride over pixels; same thread mapping):
+//   grad_src: per tap and channel t = sum_o g_o w[o, c, k] and four atomicAdds t * w_corner into
+//             a float32 (float64) buffer, cast to the feature dtype by the caller.
+//   grad_weight: per tap and channel the TILE products g_o * sample are summed over the warp
+//             with a transposing butterfly (TILE - 1 + 5 - log2 TILE shuffles instead of
+//             5 TILE), added to a block-private shared-memory copy, flushed once per block with
+//             atomicAdd.
+// The CUDA parts use only c10/cuda (no ATen/cuda), so that they compile against a CPU build of
+// torch too (see csrc/README.md).
+#include <ATen/ATen.h>
+#include <ATen/Dispatch.h>
+#include <ATen/OpMathType.h>
+#include <c10/cuda/CUDAException.h>
+#include <c10/cuda/CUDAGuard.h>
+#include <c10/cuda/CUDAStream.h>
+
+#include <algorithm>
+
+#include "epipolar_conv.h"
+#include "epipolar_geometry.h"
+
+namespace ibmvs {
+namespace {
+
+constexpr int kThreads = 256;
+constexpr unsigned kFullMask = 0xffffffffu;
+
+int device_attribute(cudaDeviceAttr attr, int device) {
+  int value = 0;
+  C10_CUDA_CHECK(cudaDeviceGetAttribute(&value, attr, device));
+  return value;
+}
+
+int next_pow2(int64_t x) {
+  int p = 1;
+  while (p < x && p < 32) p *= 2;
+  return p;
+}
+
+//! Output-channel tile: the largest power of two <= 32 covering Cout whose shared-memory need
+//! (`buffers` copies of K*C*TILE accumulators) fits `limit` bytes; 0 if none fits.
+int choose_tile(int64_t Cout, int64_t C, int64_t K, size_t acc_bytes, int buffers, size_t limit) {
+  for (int tile = next_pow2(Cout); tile >= 1; tile /= 2) {
+    if (size_t(buffers) * size_t(K * C * tile) * acc_bytes <= limit) return tile;
+  }
+  return 0;
+}
+
+template <typename acc_t, typename scalar_t>
+__device__ __forceinline__ acc_t bilinear_read(const scalar_t* __restrict__ f, const Bilinear<acc_t>& s) {
+  return s.w[0] * static_cast<acc_t>(f[s.off[0]]) + s.w[1] * static_cast<acc_t>(f[s.off[1]]) +
+         s.w[2] * static_cast<acc_t>(f[s.off[2]]) + s.w[3] * static_cast<acc_t>(f[s.off[3]]);
+}
+
+template <typename scalar_t, typename acc_t, int TILE>
+__global__ void __launch_bounds__(kThreads)
+    forward_kernel(const scalar_t* __restrict__ src, const acc_t* __restrict__ hyp, const acc_t* __restrict__ cams,
+                   const acc_t* __restrict__ wpack, const scalar_t* __restrict__ bias, scalar_t* __restrict__ out,
+                   int C, int Hs, int Ws, int H, int W, int Cout, int K) {
+  extern __shared__ __align__(16) unsigned char smem_raw[];
+  acc_t* wsh = reinterpret_cast<acc_t*>(smem_raw);
+  __shared__ acc_t cam[kCamStride];
+  const int tile = blockIdx.y;
+  const int n = blockIdx.z;
+  const int wcount = K * C * TILE;
+  const acc_t* wsrc = wpack + int64_t(tile) * wcount;
+  for (int q = threadIdx.x; q < wcount; q += blockDim.x) wsh[q] = wsrc[q];
+  if (threadIdx.x < kCamStride) cam[threadIdx.x] = cams[n * kCamStride + threadIdx.x];
+  __syncthreads();
+
+  const int HW = H * W;
+  const int pix = blockIdx.x * blockDim.x + threadIdx.x;
+  if (pix >= HW) return;
+  const int i = pix / W;
+  const int j = pix - i * W;
+  acc_t acc[TILE];
+#pragma unroll
+  for (int o = 0; o < TILE; ++o) acc[o] = acc_t(0);
+  const EpipolarPoint<acc_t> g =
+      epipolar_point<acc_t>(cam, acc_t(j) + acc_t(0.5), acc_t(i) + acc_t(0.5), hyp[int64_t(n) * HW + pix]);
+  if (g.in_front) {
+    const int64_t plane = int64_t(Hs) * Ws;
+    const scalar_t* base = src + int64_t(n) * C * plane;
+    for (int k = 0; k < K; ++k) {
+      const acc_t off = acc_t(k - kTapCenter);
+      Bilinear<acc_t> s;
+      if (!bilinear_corners<acc_t>(g.px + off * g.ux, g.py + off * g.uy, Hs, Ws, s)) continue;
+      const acc_t* wk = wsh + k * C * TILE;
+      const scalar_t* f = base;
+      for (int c = 0; c < C; ++c, f += plane) {
+        const acc_t v = bilinear_read<acc_t>(f, s);
+        const acc_t* wkc = wk + c * TILE;
+#pragma unroll
+        for (int o = 0; o < TILE; ++o) acc[o] += wkc[o] * v;
+      }
+    }
+  }
+  const int o0 = tile * TILE;
+  scalar_t* dst = out + (int64_t(n) * Cout + o0) * HW + pix;
+#pragma unroll
+  for (int o = 0; o < TILE; ++o) {
+    if (o0 + o < Cout) {
+      acc_t r = acc[o];
+      if (bias != nullptr) r += static_cast<acc_t>(bias[o0 + o]);
+      dst[int64_t(o) * HW] = static_cast<scalar_t>(r);
+    }
+  }
+}
+
+//! Sums v[0..TILE) over the 32 lanes of a warp. On return every lane holds in v[0] the total of
+//! entry `which` (its index); the lanes with lane % (32 / TILE) == 0 hold distinct entries.
+template <typename acc_t, int TILE>
+__device__ __forceinline__ void warp_sum_many(acc_t (&v)[TILE], int lane, int& which) {
+  which = 0;
+  int off = 16;
+#pragma unroll
+  for (int half = TILE / 2; half >= 1; half /= 2, off /= 2) {
+    const bool upper = (lane & off) != 0;
+#pragma unroll
+    for (int q = 0; q < half; ++q) {
+      const acc_t keep = upper ? v[q + half] : v[q];
+      const acc_t send = upper ? v[q] : v[q + half];
+      v[q] = keep + __shfl_xor_sync(kFullMask, send, off);
+    }
+    if (upper) which += half;
+  }
+  for (; off >= 1; off /= 2) v[0] += __shfl_xor_sync(kFullMask, v[0], off);
+}
+
+template <typename scalar_t, typename acc_t, int TILE, bool NEED_SRC, bool NEED_W>
+__global__ void __launch_bounds__(kThreads)
+    backward_kernel(const scalar_t* __restrict__ grad_out, const scalar_t* __restrict__ src,
+                    const acc_t* __restrict__ hyp, const acc_t* __restrict__ cams, const acc_t* __restrict__ wpack,
+                    acc_t* __restrict__ grad_src, acc_t* __restrict__ gw_pack, int C, int Hs, int Ws, int H, int W,
+                    int Cout, int K) {
+  extern __shared__ __align__(16) unsigned char smem_raw[];
+  const int wcount = K * C * TILE;
+  acc_t* wsh = reinterpret_cast<acc_t*>(smem_raw);                // [K][C][TILE] weights (NEED_SRC)
+  acc_t* gwsh = wsh + (NEED_SRC ? wcount : 0);                     // [K][C][TILE] partial grad_weight
+  __shared__ acc_t cam[kCamStride];
+  const int tile = blockIdx.y;
+  const int n = blockIdx.z;
+  if (NEED_SRC) {
+    const acc_t* wsrc = wpack + int64_t(tile) * wcount;
+    for (int q = threadIdx.x; q < wcount; q += blockDim.x) wsh[q] = wsrc[q];
+  }
+  if (NEED_W) {
+    for (int q = threadIdx.x; q < wcount; q += blockDim.x) gwsh[q] = acc_t(0);
+  }
+  if (threadIdx.x < kCamStride) cam[threadIdx.x] = cams[n * kCamStride + threadIdx.x];
+  __syncthreads();
+
+  const int lane = threadIdx.x & 31;
+  const int HW = H * W;
+  const int64_t plane = int64_t(Hs) * Ws;
+  const int o0 = tile * TILE;
+  const scalar_t* src_n = src + int64_t(n) * C * plane;
+  acc_t* gsrc_n = NEED_SRC ? grad_src + int64_t(n) * C * plane : nullptr;
+  const scalar_t* go_n = grad_out + (int64_t(n) * Cout + o0) * HW;
+  // the loop bound is uniform over the block, so that whole warps take part in the shuffles
+  for (int base = blockIdx.x * blockDim.x; base < HW; base += gridDim.x * blockDim.x) {
+    const int pix = base + threadIdx.x;
+    const bool valid = pix < HW;
+    acc_t g[TILE];
+    bool any = false;
+#pragma unroll
+    for (int o = 0; o < TILE; ++o) {
+      g[o] = (valid && o0 + o < Cout) ? static_cast<acc_t>(go_n[int64_t(o) * HW + pix]) : acc_t(0);
+      any = any || g[o] != acc_t(0);
+    }
+    EpipolarPoint<acc_t> geo{};
+    bool active = false;
+    if (valid && any) {
+      const int i = pix / W;
+      const int j = pix - i * W;
+      geo = epipolar_point<acc_t>(cam, acc_t(j) + acc_t(0.5), acc_t(i) + acc_t(0.5), hyp[int64_t(n) * HW + pix]);
+      active = geo.in_front;
+    }
+    if (!__any_sync(kFullMask, active)) continue;
+    for (int k = 0; k < K; ++k) {
+      const acc_t off = acc_t(k - kTapCenter);
+      Bilinear<acc_t> s;
+      const bool hit = active && bilinear_corners<acc_t>(geo.px + off * geo.ux, geo.py + off * geo.uy, Hs, Ws, s);
+      if (!__any_sync(kFullMask, hit)) continue;
+      if (!hit) {
+#pragma unroll
+        for (int q = 0; q < 4; ++q) {
+          s.w[q] = acc_t(0);
+          s.off[q] = 0;
+        }
+      }
+      const scalar_t* f = src_n;
+      for (int c = 0; c < C; ++c, f += plane) {
+        const int wi = (k * C + c) * TILE;
+        if (NEED_W) {
+          const acc_t v = hit ? bilinear_read<acc_t>(f, s) : acc_t(0);
+          acc_t prod[TILE];
+#pragma unroll
+          for (int o = 0; o < TILE; ++o) prod[o] = g[o] * v;
+          int which;
+          warp_sum_many<acc_t, TILE>(prod, lane, which);
+          if ((lane & (32 / TILE - 1)) == 0 && prod[0] != acc_t(0)) atomicAdd(gwsh + wi + which, prod[0]);
+        }
+        if (NEED_SRC && hit) {
+          acc_t t = 0;
+#pragma unroll
+          for (int o = 0; o < TILE; ++o) t += g[o] * wsh[wi + o];
+          acc_t* gp = gsrc_n + int64_t(c) * plane;
+#pragma unroll
+          for (int q = 0; q < 4; ++q) {
+            if (s.w[q] != acc_t(0)) atomicAdd(gp + s.off[q], s.w[q] * t);
+          }
+        }
+      }
+    }
+  }
+  if (NEED_W) {
+    __syncthreads();
+    acc_t* gdst = gw_pack + int64_t(tile) * wcount;
+    for (int q = threadIdx.x; q < wcount; q += blockDim.x) {
+      const acc_t v = gwsh[q];
+      if (v != acc_t(0)) atomicAdd(gdst + q, v);
+    }
+  }
+}
+
+//! weight [Cout, C, K] -> [tiles, K, C, TILE] in the accumulation dtype (zero padded).
+at::Tensor pack_weight(const at::Tensor& weight, int tile, at::ScalarType acc) {
+  const int64_t Cout = weight.size(0), C = weight.size(1), K = weight.size(2);
+  const int64_t tiles = (Cout + tile - 1) / tile;
+  at::Tensor padded = at::zeros({tiles * tile, C, K}, weight.options().dtype(acc));
+  padded.narrow(0, 0, Cout).copy_(weight);
+  return padded.view({tiles, tile, C, K}).permute({0, 3, 2, 1}).contiguous();
+}
+
+//! Inverse of pack_weight: [tiles, K, C, TILE] -> [Cout, C, K].
+at::Tensor unpack_weight(const at::Tensor& packed, int64_t Cout) {
+  const int64_t tiles = packed.size(0), K = packed.size(1), C = packed.size(2), tile = packed.size(3);
+  return packed.permute({0, 3, 2, 1}).reshape({tiles * tile, C, K}).narrow(0, 0, Cout);
+}
+
+template <typename Kernel>
+void allow_shared_memory(Kernel kernel, size_t bytes) {
+  if (bytes > 48 * 1024) {
+    C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(bytes)));
+  }
+}
+
+size_t shared_limit(int device) {
+  return size_t(device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin, device)) - kCamStride * sizeof(double);
+}
+
+#define IBMVS_TILE_SWITCH(tile, ...)                                  \
+  switch (tile) {                                                     \
+    case 32: { constexpr int TILE = 32; __VA_ARGS__(); break; }       \
+    case 16: { constexpr int TILE = 16; __VA_ARGS__(); break; }       \
+    case 8: { constexpr int TILE = 8; __VA_ARGS__(); break; }         \
+    case 4: { constexpr int TILE = 4; __VA_ARGS__(); break; }         \
+    case 2: { constexpr int TILE = 2; __VA_ARGS__(); break; }         \
+    default: { constexpr int TILE = 1; __VA_ARGS__(); break; }        \
+  }
+
+}  // namespace
+
+void epipolar_conv_forward_cuda(const at::Tensor& src, const at::Tensor& hyp, const at::Tensor& cams,
+                                const at::Tensor& weight, const at::Tensor& bias, at::Tensor& out) {
+  const c10::cuda::CUDAGuard guard(src.device());
+  const int device = src.get_device();
+  const int64_t N = src.size(0), C = src.size(1), Cout = weight.size(0), K = weight.size(2);
+  const int Hs = int(src.size(2)), Ws = int(src.size(3)), H = int(out.size(2)), W = int(out.size(3));
+  TORCH_CHECK(N <= 65535, "epipolar_deform_conv (CUDA): at most 65535 pairs per call, got ", N);
+  const size_t acc_bytes = hyp.element_size();
+  const int tile = choose_tile(Cout, C, K, acc_bytes, 1, shared_limit(device));
+  TORCH_CHECK(tile > 0, "epipolar_deform_conv (CUDA): C = ", C, " input channels do not fit in shared memory");
+  const at::Tensor wpack = pack_weight(weight, tile, hyp.scalar_type());
+  const int64_t tiles = (Cout + tile - 1) / tile;
+  const size_t smem = size_t(K * C * tile) * acc_bytes;
+  const dim3 grid(unsigned((int64_t(H) * W + kThreads - 1) / kThreads), unsigned(tiles), unsigned(N));
+  cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, src.scalar_type(), "epipolar_conv_forward_cuda", [&] {
+    using acc_t = at::opmath_type<scalar_t>;
+    IBMVS_TILE_SWITCH(tile, [&] {
+      auto kernel = forward_kernel<scalar_t, acc_t, TILE>;
+      allow_shared_memory(kernel, smem);
+      kernel<<<grid, kThreads, smem, stream>>>(src.data_ptr<scalar_t>(), hyp.data_ptr<acc_t>(), cams.data_ptr<acc_t>(),
+                                               wpack.data_ptr<acc_t>(),
+                                               bias.defined() ? bias.data_ptr<scalar_t>() : nullptr,
+                                               out.data_ptr<scalar_t>(), int(C), Hs, Ws, H, W, int(Cout), int(K));
+      C10_CUDA_KERNEL_LAUNCH_CHECK();
+    });
+  });
+}
+
+void epipolar_conv_backward_cuda(const at::Tensor& grad_out, const at::Tensor& src, const at::Tensor& hyp,
+                                 const at::Tensor& cams, const at::Tensor& weight, at::Tensor& grad_src,
+                                 at::Tensor& grad_weight) {
+  const c10::cuda::CUDAGuard guard(src.device());
+  const int device = src.get_device();
+  const bool need_src = grad_src.defined(), need_w = grad_weight.defined();
+  if (!need_src && !need_w) return;
+  const int64_t N = src.size(0), C = src.size(1), Cout = weight.size(0), K = weight.size(2);
+  const int Hs = int(src.size(2)), Ws = int(src.size(3)), H = int(grad_out.size(2)), W = int(grad_out.size(3));
+  TORCH_CHECK(N <= 65535, "epipolar_deform_conv (CUDA): at most 65535 pairs per call, got ", N);
+  const size_t acc_bytes = hyp.element_size();
+  const int buffers = int(need_src) + int(need_w);
+  const int tile = choose_tile(Cout, C, K, acc_bytes, buffers, std::min<size_t>(shared_limit(device), 100 * 1024));
+  TORCH_CHECK(tile > 0, "epipolar_deform_conv (CUDA): C = ", C, " input channels do not fit in shared memory");
+  const at::Tensor wpack = pack_weight(weight, tile, hyp.scalar_type());
+  const int64_t tiles = (Cout + tile - 1) / tile;
+  at::Tensor gw_pack;
+  if (need_w) gw_pack = at::zeros({tiles, K, C, tile}, hyp.options());
+  const size_t smem = size_t(buffers) * size_t(K * C * tile) * acc_bytes;
+  // persistent blocks: about 8 resident blocks per multiprocessor over the whole grid
+  const int64_t sms = device_attribute(cudaDevAttrMultiProcessorCount, device);
+  const int64_t pixel_blocks = (int64_t(H) * W + kThreads - 1) / kThreads;
+  const int64_t per_pair = std::max<int64_t>(1, (8 * sms + tiles * N - 1) / (tiles * N));
+  const dim3 grid(unsigned(std::min(pixel_blocks, per_pair)), unsigned(tiles), unsigned(N));
+  cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
+  AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, src.scalar_type(), "epipolar_conv_backward_cuda", [&] {
+    using acc_t = at::opmath_type<scalar_t>;
+    IBMVS_TILE_SWITCH(tile, [&] {
+      auto launch = [&](auto kernel) {
+        allow_shared_memory(kernel, smem);
+        kernel<<<grid, kThreads, smem, stream>>>(
+            grad_out.data_ptr<scalar_t>(), src.data_ptr<scalar_t>(), hyp.data_ptr<acc_t>(), cams.data_ptr<acc_t>(),
+            wpack.data_ptr<acc_t>(), need_src ? grad_src.data_ptr<acc_t>() : nullptr,
+            need_w ? gw_pack.data_ptr<acc_t>() : nullptr, int(C), Hs, Ws, H, W, int(Cout), int(K));
+        C10_CUDA_KERNEL_LAUNCH_CHECK();
+      };
+      if (need_src && need_w) launch(backward_kernel<scalar_t, acc_t, TILE, true, true>);
+      else if (need_src) launch(backward_kernel<scalar_t, acc_t, TILE, true, false>);
+      else launch(backward_kernel<scalar_t, acc_t, TILE, false, true>);
+    });
+  });
+  if (need_w) grad_weight.add_(unpack_weight(gw_pack, Cout));
+}
+
+}  // namespace ibmvs

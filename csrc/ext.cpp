@@ -1,0 +1,40 @@
+// Python bindings of the compiled ops. Built as `ibmvs._C` by setup.py or, on first use, as a
+// JIT module by ibmvs/ops/_ext.py; the wrappers there add the argument checks with Python-level
+// messages and the autograd functions.
+#include <torch/extension.h>
+#include <torch/version.h>
+
+#include "epipolar_conv.h"
+#include "update_entropy.h"
+
+namespace {
+bool has_cuda() {
+#ifdef IBMVS_WITH_CUDA
+  return true;
+#else
+  return false;
+#endif
+}
+}  // namespace
+
+PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
+  m.doc() = "IB-MVS hot-path ops: fused epipolar deformable convolution, hypothesis update, entropy";
+  m.attr("torch_version") = std::to_string(TORCH_VERSION_MAJOR) + "." + std::to_string(TORCH_VERSION_MINOR);
+  m.def("has_cuda", &has_cuda, "Whether the CUDA kernels were compiled in");
+  m.def("epipolar_deform_conv_forward", &ibmvs::epipolar_deform_conv_forward,
+        "Fused epipolar deformable convolution -> [N, Cout, H, W]", py::arg("src_feat"), py::arg("inv_depth"),
+        py::arg("K_ref_inv"), py::arg("K_src"), py::arg("R"), py::arg("t"), py::arg("weight"), py::arg("bias"));
+  m.def("epipolar_deform_conv_backward", &ibmvs::epipolar_deform_conv_backward,
+        "Gradients (src_feat, weight, bias); None where not requested", py::arg("grad_out"), py::arg("src_feat"),
+        py::arg("inv_depth"), py::arg("K_ref_inv"), py::arg("K_src"), py::arg("R"), py::arg("t"), py::arg("weight"),
+        py::arg("need_src"), py::arg("need_weight"), py::arg("need_bias"));
+  m.def("hypothesis_update", &ibmvs::hypothesis_update, "(H_next [B,1,H,W], H_s [B,S,H,W] or None)",
+        py::arg("inv_depth"), py::arg("masks"), py::arg("weights_logit"), py::arg("step"), py::arg("fusion"),
+        py::arg("write_per_source"));
+  m.def("entropy_forward", &ibmvs::entropy_forward, "Binary entropy of clamped masks", py::arg("masks"),
+        py::arg("eps"));
+  m.def("entropy_backward", &ibmvs::entropy_backward, "grad * dE/dmasks", py::arg("grad"), py::arg("masks"),
+        py::arg("eps"));
+  m.def("sigmoid_entropy", &ibmvs::sigmoid_entropy, "(sigmoid(logits), entropy(sigmoid(logits)))",
+        py::arg("logits"), py::arg("eps"));
+}

@@ -1,0 +1,102 @@
+"""Per-view IB-MVS depth estimation with a cache of image features."""
+from __future__ import annotations
+
+import contextlib
+from collections import OrderedDict
+
+import numpy as np
+import torch
+
+from ibmvs.geometry import relative_pose
+from ibmvs.model import IBMVS, Features, ViewCameras, pad_to_multiple
+from ibmvs.reconstruct.views import WorkView
+
+#: Peak bytes per (padded) pixel and source view of one view's inference, and per pixel for the
+#: reference-only part. From the layer widths: at the full-resolution level the widest live set is
+#: Conc6 (10 F at half resolution) plus the encoder skips Conv2/Conv5 and the decoder, about 110
+#: float32 channels per pixel and source, i.e. ~440 B; we budget 600 B (float32) to cover the
+#: allocator's slack. bfloat16 halves the activations.
+BYTES_PER_PIXEL_SOURCE = {"float32": 600, "bfloat16": 320}
+BYTES_PER_PIXEL_REF = 400
+
+
+def estimate_view_bytes(width: int, height: int, num_src: int, dtype: str, cached_images: int) -> int:
+    """Rough peak memory of one view's depth estimation at ``width x height`` (padded)."""
+    px = width * height
+    feature_bytes = px * (8 + 16 / 4 + 32 / 16) * (4 if dtype == "float32" else 2)
+    return int(px * (num_src * BYTES_PER_PIXEL_SOURCE[dtype] + BYTES_PER_PIXEL_REF) + cached_images * feature_bytes)
+
+
+def available_bytes(device: torch.device) -> int:
+    """Free memory of the device (CUDA: free device memory; CPU: MemAvailable)."""
+    if device.type == "cuda":
+        free, _ = torch.cuda.mem_get_info(device)
+        return int(free)
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 1 << 62  # unknown: do not limit
+
+
+class DepthEstimator:
+    """Runs IB-MVS per reference view; each image's FPN features are computed once (LRU cache)."""
+
+    def __init__(self, model: IBMVS, views: list[WorkView], device: torch.device, dtype: str, cache_size: int):
+        self.model, self.views, self.device = model, views, device
+        self.autocast_dtype = torch.bfloat16 if dtype == "bfloat16" else None
+        stride = model.cfg.stride
+        self.padded = (max(-(-v.size[1] // stride) * stride for v in views),
+                       max(-(-v.size[0] // stride) * stride for v in views))
+        self.cache: OrderedDict[int, Features] = OrderedDict()
+        self.cache_size = max(cache_size, 1)
+        self.images: dict[int, torch.Tensor] = {}
+
+    def _autocast(self):
+        if self.autocast_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=self.autocast_dtype)
+
+    def image(self, i: int) -> torch.Tensor:
+        """``[3, H, W]`` image of view ``i`` at depth-map resolution (CPU, cached)."""
+        if i not in self.images:
+            self.images[i] = self.views[i].load()
+        return self.images[i]
+
+    def features(self, i: int) -> Features:
+        if i in self.cache:
+            self.cache.move_to_end(i)
+            return self.cache[i]
+        img = pad_to_multiple(self.image(i)[None], self.model.cfg.stride, self.padded).to(self.device)
+        with torch.inference_mode(), self._autocast():
+            feats = self.model.encode(img)
+        self.cache[i] = feats
+        while len(self.cache) > self.cache_size:
+            self.cache.popitem(last=False)
+        return feats
+
+    @torch.inference_mode()
+    def estimate(self, ref: int, sources: list[int], depth_range: tuple[float, float], iters: int):
+        """Depth and confidence of view ``ref``: two ``[H, W]`` float32 numpy arrays."""
+        v = self.views[ref]
+        dev = self.device
+        K_ref = torch.tensor(v.K, dtype=torch.float64)
+        Rr, tr = torch.tensor(v.R), torch.tensor(v.t)
+        Rs = torch.stack([torch.tensor(self.views[s].R) for s in sources])
+        ts = torch.stack([torch.tensor(self.views[s].t) for s in sources])
+        R, t = relative_pose(Rr, tr, Rs, ts)
+        K_src = torch.stack([torch.tensor(self.views[s].K) for s in sources])
+        cams = ViewCameras(K_ref[None].float().to(dev), K_src[None].float().to(dev), R[None].float().to(dev),
+                           t[None].float().to(dev))
+        ref_f = self.features(ref)
+        src_f = Features.cat([self.features(s) for s in sources])
+        with self._autocast():
+            out = self.model.infer(ref_f, src_f, cams, torch.tensor([depth_range[0]], device=dev),
+                                   torch.tensor([depth_range[1]], device=dev), iters)
+        W, H = v.size
+        depth = out.depth[0, 0, :H, :W].float().cpu().numpy()
+        conf = out.confidence[0, 0, :H, :W].float().cpu().numpy()
+        return depth.astype(np.float32), conf.astype(np.float32)

@@ -1,0 +1,230 @@
+"""``ibmvs reconstruct``: COLMAP scene -> per-view IB-MVS depth -> fused point cloud."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import click
+import numpy as np
+import torch
+
+from ibmvs import __version__, ops
+from ibmvs.errors import InputError
+from ibmvs.fusion import FusionConfig, fuse_point_cloud, normals_from_depth
+from ibmvs.io.atomic import atomic_write_text
+from ibmvs.io.dense import write_dense_map
+from ibmvs.io.ply import write_point_cloud, write_vis
+from ibmvs.model import DEFAULT_WEIGHTS, load_model
+from ibmvs.reconstruct.config import DEFAULT_MAX_SIZE, ReconstructConfig
+from ibmvs.reconstruct.depth_stage import DepthEstimator, available_bytes, estimate_view_bytes
+from ibmvs.reconstruct.previews import write_confidence_preview, write_depth_preview
+from ibmvs.reconstruct.views import WorkView, make_work_views, rescale_views
+from ibmvs.reconstruct.workspace import Workspace
+from ibmvs.scene import Scene
+from ibmvs.view_selection import ViewSelectionConfig, plan_views
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        raise InputError(f"--device {name!r}: expected auto, cpu, cuda or cuda:N") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise InputError(f"--device {name}: CUDA is not available on this machine (use --device cpu)")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise InputError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s)")
+    elif dev.type != "cpu":
+        raise InputError(f"--device {name!r}: expected auto, cpu, cuda or cuda:N")
+    return dev
+
+
+def check_writable(out: Path, workspace: Path) -> None:
+    """Fail before any work if the cloud or the workspace cannot be written."""
+    if out.is_dir():
+        raise InputError(f"--out {out}: is a folder; give the path of the .ply file to write")
+    for folder, what in ((out.parent, "--out"), (workspace, "workspace")):
+        probe = folder
+        while not probe.exists():
+            probe = probe.parent
+        if not probe.is_dir() or not os.access(probe, os.W_OK | os.X_OK):
+            raise InputError(f"{what} {folder}: cannot write there (no permission or not a folder)")
+    if out.exists() and not os.access(out, os.W_OK):
+        raise InputError(f"--out {out}: file exists and is not writable")
+
+
+def _file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
+
+
+def _fit_memory(views, cfg, device, log) -> list[WorkView]:
+    """Lower the resolution when a view would not fit (or stop when --max-size was given)."""
+    stride = 16
+    for _ in range(8):
+        W = max(-(-v.size[0] // stride) * stride for v in views)
+        H = max(-(-v.size[1] // stride) * stride for v in views)
+        need = estimate_view_bytes(W, H, cfg.num_src, cfg.dtype, min(cfg.feature_cache, len(views)))
+        free = available_bytes(device)
+        if need <= 0.9 * free:
+            return views
+        side = max(W, H)
+        if cfg.max_size is not None:
+            raise InputError(f"a {W}x{H} view needs about {need / 2**30:.1f} GiB but only {free / 2**30:.1f} GiB are "
+                             f"free on {device}; lower --max-size (now {cfg.max_size})")
+        new_side = int(side * (0.9 * free / need) ** 0.5) // stride * stride
+        if new_side < 64:
+            raise InputError(f"not enough memory on {device} even for 64-pixel views ({free / 2**30:.2f} GiB free)")
+        log(f"warning: a {W}x{H} view needs about {need / 2**30:.1f} GiB, {free / 2**30:.1f} GiB free on {device}; "
+            f"lowering the resolution to a longest side of {new_side}")
+        views = rescale_views(views, new_side)
+    return views
+
+
+def reconstruct(cfg: ReconstructConfig, log=None, progress: bool = True) -> dict:
+    """Run the whole pipeline; returns the summary that is also written as JSON.
+
+    Every check on the input happens before any output is written.
+    """
+    log = log or (lambda msg: click.echo(msg, err=True))
+    cfg.validate()
+    t_start = time.perf_counter()
+    times: dict[str, float] = {}
+
+    # 1. validate everything before doing any work --------------------------------------------
+    device = resolve_device(cfg.device)
+    check_writable(cfg.out, cfg.workspace)
+    if not cfg.images.is_dir():
+        raise InputError(f"--images {cfg.images}: image folder not found")
+    scene = Scene.load(cfg.sparse, cfg.images, check_images=True, strict=True)
+    if len(scene.views) < 2:
+        raise InputError(f"{cfg.sparse}: needs at least 2 registered images, found {len(scene.views)}")
+    if len(scene.points) == 0 and cfg.depth_range is None:
+        raise InputError(f"{cfg.sparse}: the model has no 3D points; give --depth-range MIN,MAX")
+    plan = plan_views(scene, ViewSelectionConfig(num_src=cfg.num_src), depth_range=cfg.depth_range)
+    for w in plan.depth.warnings:
+        log(f"warning: {w}")
+    no_src = [scene.views[i].name for i, s in enumerate(plan.sources) if not s]
+    if no_src:
+        raise InputError(f"view {no_src[0]} shares no sparse points with any other view "
+                         f"({len(no_src)} such view(s)); cannot pick source views")
+    weights = cfg.weights or DEFAULT_WEIGHTS
+    model = load_model(weights, device)
+    ops.set_backend(cfg.backend)
+    fusion_cfg = FusionConfig.preset(cfg.preset, min_consistent_views=cfg.min_consistent_views,
+                                     reproj_error=cfg.reproj_error, rel_depth_error=cfg.rel_depth_error,
+                                     confidence_threshold=cfg.min_confidence)
+    times["load"] = time.perf_counter() - t_start
+
+    # 2. working views: undistortion (cached), resolution, memory ---------------------------
+    t0 = time.perf_counter()
+    ws = Workspace(cfg.workspace)
+    ws.root.mkdir(parents=True, exist_ok=True)
+    max_size = cfg.max_size if cfg.max_size is not None else DEFAULT_MAX_SIZE[device.type]
+    views = make_work_views(scene, ws.root, max_size)
+    views = _fit_memory(views, cfg, device, log)
+    estimator = DepthEstimator(model, views, device, cfg.dtype, cfg.feature_cache)
+    ws.write_images(views, estimator.image)
+    ws.write_sparse(scene, views)
+    ws.write_cfgs(views, plan.sources)
+    atomic_write_text(ws.root / "ibmvs_config.json", json.dumps(
+        {"ibmvs_version": __version__, "config": cfg.to_dict(), "max_size": max_size, "device": str(device),
+         "backend": ops.resolved_backend(cfg.backend), "fusion": fusion_cfg.__dict__, "weights": str(weights)},
+        indent=1, default=str))
+    times["prepare"] = time.perf_counter() - t0
+    log(f"ibmvs: {len(views)} views at up to {max(v.size[0] for v in views)}x{max(v.size[1] for v in views)}, "
+        f"S={cfg.num_src}, T={cfg.iters}, device {device}, {cfg.dtype}, ops backend {ops.resolved_backend(cfg.backend)}")
+
+    # 3. depth per view ---------------------------------------------------------------------
+    t0 = time.perf_counter()
+    weights_id = _file_digest(Path(weights))
+    per_view_seconds, skipped = {}, 0
+    bar = click.progressbar(range(len(views)), label="depth maps", show_eta=True, show_pos=True, file=sys.stderr) \
+        if progress else None
+    with (bar if bar is not None else _null()) as it:
+        for i in (it if bar is not None else range(len(views))):
+            v = views[i]
+            src = plan.sources[i]
+            d_range = tuple(float(x) for x in plan.depth.ranges[i])
+            key = {"weights": weights_id, "iters": cfg.iters, "sources": [views[s].name for s in src],
+                   "depth_range": list(d_range), "size": list(v.size), "dtype": cfg.dtype,
+                   "K": np.round(v.K, 9).tolist()}
+            if cfg.resume and ws.view_done(v.name, key):
+                skipped += 1
+                continue
+            tv = time.perf_counter()
+            depth, conf = estimator.estimate(i, src, d_range, cfg.iters)
+            normals = normals_from_depth(torch.from_numpy(depth), torch.tensor(v.K, dtype=torch.float32)).numpy()
+            seconds = time.perf_counter() - tv
+            ws.write_view(v.name, key, depth, conf, normals, seconds)
+            per_view_seconds[v.name] = seconds
+    times["depth"] = time.perf_counter() - t0
+
+    # 4. fusion -------------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    W = max(v.size[0] for v in views)
+    H = max(v.size[1] for v in views)
+    depths = torch.zeros(len(views), H, W)
+    confs = torch.zeros(len(views), H, W)
+    imgs = torch.zeros(len(views), 3, H, W)
+    for i, v in enumerate(views):
+        d, c = ws.read_view(v.name)
+        w, h = v.size
+        depths[i, :h, :w] = torch.from_numpy(d)
+        confs[i, :h, :w] = torch.from_numpy(c)
+        imgs[i, :, :h, :w] = estimator.image(i)
+    Ks = torch.tensor(np.stack([v.K for v in views]))
+    Rs = torch.tensor(np.stack([v.R for v in views]))
+    ts = torch.tensor(np.stack([v.t for v in views]))
+    cloud = fuse_point_cloud(depths.to(device), Ks.to(device), Rs.to(device), ts.to(device), imgs, plan.sources,
+                             fusion_cfg, confs.to(device) if cfg.min_confidence is not None else None)
+    for i, v in enumerate(views):
+        w, h = v.size
+        geo = np.ascontiguousarray(cloud.fused_depths[i, :h, :w], np.float32)
+        write_dense_map(ws.depth_map(v.name, "geometric"), geo)
+        geo_normals = normals_from_depth(torch.from_numpy(geo), torch.tensor(v.K, dtype=torch.float32)).numpy()
+        write_dense_map(ws.normal_map(v.name, "geometric"), geo_normals)
+        if cfg.previews:
+            raw, conf = ws.read_view(v.name)
+            write_depth_preview(ws.preview(v.name, "depth"), raw)
+            write_depth_preview(ws.preview(v.name, "geometric"), geo)
+            write_confidence_preview(ws.preview(v.name, "confidence"), conf)
+    cfg.out.parent.mkdir(parents=True, exist_ok=True)
+    write_point_cloud(cfg.out, cloud.xyz, normals=cloud.normals, rgb=cloud.rgb)
+    write_vis(cfg.out.with_name(cfg.out.name + ".vis"), cloud.visibility)
+    times["fusion"] = time.perf_counter() - t0
+    times["total"] = time.perf_counter() - t_start
+
+    diag = cloud.diagnostics
+    summary = {
+        "views": len(views), "views_computed": len(per_view_seconds), "views_resumed": skipped,
+        "points": len(cloud), "cloud": str(cfg.out), "workspace": str(ws.root),
+        "size": [W, H], "device": str(device), "dtype": cfg.dtype, "backend": ops.resolved_backend(cfg.backend),
+        "times_s": times, "per_view_s": per_view_seconds,
+        "fusion": {"config": fusion_cfg.__dict__, "diagnostics": diag.to_dict(), "explanation": diag.explain(fusion_cfg)},
+    }
+    atomic_write_text(ws.root / "ibmvs_summary.json", json.dumps(summary, indent=1, default=str))
+    mean_view = np.mean(list(per_view_seconds.values())) if per_view_seconds else 0.0
+    log(f"ibmvs: {len(cloud)} points from {len(views)} views -> {cfg.out} "
+        f"(depth {times['depth']:.1f} s, {mean_view:.2f} s/view; fusion {times['fusion']:.1f} s; total {times['total']:.1f} s)")
+    kept_share = diag.kept / max(diag.valid_pixels, 1)
+    if kept_share < 0.05:
+        log(f"warning: {diag.explain(fusion_cfg)}")
+    return summary
+
+
+class _null:
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *exc):
+        return False

@@ -1,0 +1,203 @@
+"""The three training stages of Sec. 4.1, one function each: a batch in, the loss out.
+
+A batch is the collated form of the samples of :mod:`ibmvs.data.datasets`:
+``ref_image [B, 3, H, W]``, ``src_images [B, S, 3, H, W]``, ``ref_K [B, 3, 3]``,
+``src_K [B, S, 3, 3]``, ``rel_R [B, S, 3, 3]``, ``rel_t [B, S, 3]`` (source from reference),
+``ref_depth [B, H, W]`` (0 = invalid), ``depth_min [B]``, ``depth_max [B]``.
+
+Randomness of a step (``D_rand``, the chosen sources, the iteration ``t``) comes from the
+``rand`` CPU generator passed in, so that a step is reproducible from its seed (see
+:func:`ibmvs.train.loop.step_generator`).
+
+:class:`TrainingStep` wraps the network as one ``nn.Module`` whose ``forward`` computes a stage's
+loss: that is the module to hand to ``DistributedDataParallel``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn as nn
+
+from ibmvs import ops
+from ibmvs.geometry import inverse_depth_range
+from ibmvs.model.network import IBMVS, Features, ViewCameras
+from ibmvs.train.config import TrainConfig
+from ibmvs.train.losses import GroundTruth, LossTerms, ground_truth_pyramid, multilevel_loss
+
+BATCH_KEYS = ("ref_image", "src_images", "ref_K", "src_K", "rel_R", "rel_t", "ref_depth", "depth_min", "depth_max")
+
+
+@dataclass
+class StageLoss:
+    """The loss of one step: ``loss`` (scalar), per-level parts summed over iterations and masks,
+    and stage-specific numbers for the log (``per_iteration`` in stage 2, ``t`` in stage 3)."""
+
+    loss: torch.Tensor
+    levels: list[torch.Tensor]
+    info: dict = field(default_factory=dict)
+
+
+def check_batch(batch: dict) -> tuple[int, int, int, int]:
+    """Check the shapes of a collated batch; returns ``(B, S, H, W)``."""
+    missing = [k for k in BATCH_KEYS if k not in batch]
+    if missing:
+        raise ValueError(f"batch lacks {missing}")
+    B, S, _, H, W = batch["src_images"].shape
+    expected = {
+        "ref_image": (B, 3, H, W), "src_images": (B, S, 3, H, W), "ref_K": (B, 3, 3), "src_K": (B, S, 3, 3),
+        "rel_R": (B, S, 3, 3), "rel_t": (B, S, 3), "ref_depth": (B, H, W), "depth_min": (B,), "depth_max": (B,),
+    }
+    for k, shape in expected.items():
+        if tuple(batch[k].shape) != shape:
+            raise ValueError(f"batch[{k!r}] has shape {tuple(batch[k].shape)}, expected {shape}")
+    return B, S, H, W
+
+
+def pick_sources(batch: dict, num: int, rand: torch.Generator) -> dict:
+    """The batch restricted to ``num`` of its sources, drawn at random per sample (identity when
+    the batch holds exactly ``num``)."""
+    B, S, _, _ = check_batch(batch)
+    if num > S:
+        raise ValueError(f"the batch holds {S} source views, the stage needs {num}")
+    if num == S:
+        return batch
+    idx = torch.stack([torch.randperm(S, generator=rand)[:num] for _ in range(B)])  # [B, num]
+    out = dict(batch)
+    for k in ("src_images", "src_K", "rel_R", "rel_t"):
+        x = batch[k]
+        i = idx.to(x.device).view(B, num, *([1] * (x.dim() - 2))).expand(B, num, *x.shape[2:])
+        out[k] = torch.gather(x, 1, i)
+    return out
+
+
+def _context(model: IBMVS, batch: dict):
+    """FPN features of reference and sources, and the network's per-view context."""
+    B, S = batch["src_images"].shape[:2]
+    feats = model.encode(torch.cat([batch["ref_image"], batch["src_images"].flatten(0, 1)], 0))
+    ref = Features([x[:B] for x in feats.levels])
+    src = Features([x[B:] for x in feats.levels])
+    cams = ViewCameras(batch["ref_K"].float(), batch["src_K"].float(), batch["rel_R"].float(), batch["rel_t"].float())
+    return model.prepare(ref, src, cams)
+
+
+def _uniform(rand: torch.Generator, shape, device) -> torch.Tensor:
+    return torch.rand(shape, generator=rand, dtype=torch.float32).to(device)
+
+
+def _accumulate(acc: LossTerms | None, terms: LossTerms) -> LossTerms:
+    if acc is None:
+        return terms
+    return LossTerms(acc.total + terms.total, [a + b for a, b in zip(acc.levels, terms.levels)])
+
+
+def stage1_loss(model: IBMVS, batch: dict, cfg: TrainConfig, rand: torch.Generator) -> StageLoss:
+    """Stage 1: D-Net on uniform random inverse-depth hypotheses.
+
+    ``H = D_rand`` with ``D_rand ~ U[D_max, D_min]`` per sample, constant over the image (paper,
+    after Bi3D), or per pixel with ``cfg.stage1_hypothesis = "pixel"``; loss on the masks of
+    all ``S`` sources at the three levels. W-Net outputs do not enter the loss.
+    """
+    batch = pick_sources(batch, cfg.num_sources, rand)
+    B, S, H, W = check_batch(batch)
+    gt = ground_truth_pyramid(batch["ref_depth"])
+    ctx = _context(model, batch)
+    D_min, D_max, _ = inverse_depth_range(batch["depth_min"].float(), batch["depth_max"].float())
+    shape = (B, 1, 1, 1) if cfg.stage1_hypothesis == "constant" else (B, 1, H, W)
+    u = _uniform(rand, shape, D_min.device)
+    hyp = (D_max.view(-1, 1, 1, 1) + u * (D_min - D_max).view(-1, 1, 1, 1)).expand(B, 1, H, W).contiguous()
+    levels = model.decide(ctx, hyp)
+    terms = multilevel_loss([lv.masks for lv in levels], hyp, gt, cfg.level_weights, cfg.prob_eps)
+    return StageLoss(terms.total, terms.levels)
+
+
+def stage2_loss(model: IBMVS, batch: dict, cfg: TrainConfig, rand: torch.Generator) -> StageLoss:
+    """Stage 2: the iterative algorithm with one random source, loss summed over ``T`` iterations.
+
+    ``H^0 = (D_max + D_min) / 2``; at each ``t``: masks ``B^t`` for ``H^t``, loss ``L^t``, and
+    ``H^{t+1} = H^t - R / 2^(t+1) (2 B^t - 1)`` (Eq. 2, one source, no fusion). ``H^{t+1}`` is
+    detached: no back-propagation across iterations (the shared features still receive the
+    gradients of every ``L^t``).
+    """
+    batch = pick_sources(batch, 1, rand)
+    B, S, H, W = check_batch(batch)
+    gt = ground_truth_pyramid(batch["ref_depth"])
+    ctx = _context(model, batch)
+    D_min, D_max, R = inverse_depth_range(batch["depth_min"].float(), batch["depth_max"].float())
+    hyp = ((D_max + D_min) / 2).view(-1, 1, 1, 1).expand(B, 1, H, W).contiguous()  # H^0
+    acc, per_iteration = None, []
+    for t in range(cfg.iterations):
+        levels = model.decide(ctx, hyp)  # B^t at all levels
+        terms = multilevel_loss([lv.masks for lv in levels], hyp, gt, cfg.level_weights, cfg.prob_eps)  # L^t
+        acc = _accumulate(acc, terms)
+        per_iteration.append(terms.total.detach())
+        step = R / 2 ** (t + 1)  # ΔR^t (negative)
+        full = levels[-1]
+        # Eq. 2 with the single source: H^{t+1} = H^t - ΔR^t (2 B^t - 1)
+        hyp, _ = ops.hypothesis_update(hyp, full.masks.detach(), None, step, "mean")
+        hyp = hyp.detach()
+    return StageLoss(acc.total, acc.levels, {"per_iteration": per_iteration})
+
+
+def stage3_loss(model: IBMVS, batch: dict, cfg: TrainConfig, rand: torch.Generator) -> StageLoss:
+    """Stage 3: W-Net jointly with D-Net, ``S`` random sources, one random iteration ``t``.
+
+    ``t ~ U{0, ..., T-1}``; iterations ``0..t-1`` run without gradients exactly as in inference
+    (Eq. 2 per source, Eq. 3 fusion with the W-Net weights); at ``t`` the loss is the sum of the
+    losses of the ``S`` individual masks ``B_s^t`` and of the fused mask
+    ``B^t = sum_s W_s B_s / sum_s W_s`` at every level.
+    """
+    batch = pick_sources(batch, cfg.num_sources, rand)
+    B, S, H, W = check_batch(batch)
+    gt = ground_truth_pyramid(batch["ref_depth"])
+    ctx = _context(model, batch)
+    D_min, D_max, R = inverse_depth_range(batch["depth_min"].float(), batch["depth_max"].float())
+    hyp = ((D_max + D_min) / 2).view(-1, 1, 1, 1).expand(B, 1, H, W).contiguous()  # H^0
+    t_loss = int(torch.randint(cfg.iterations, (1,), generator=rand))
+    with torch.no_grad():
+        for t in range(t_loss):
+            full = model.decide(ctx, hyp)[-1]
+            # Eq. 2 and 3: H_s^{t+1} = H^t - ΔR^t (2 B_s^t - 1);  H^{t+1} = Σ_s W_s H_s / Σ_s W_s
+            hyp, _ = ops.hypothesis_update(hyp, full.masks, full.weights_logit, R / 2 ** (t + 1), cfg.fusion)
+    hyp = hyp.detach()
+    levels = model.decide(ctx, hyp)
+    masks = [torch.cat([lv.masks, ops.fuse_masks(lv.masks, lv.weights_logit, cfg.fusion)], 1) for lv in levels]
+    terms = multilevel_loss(masks, hyp, gt, cfg.level_weights, cfg.prob_eps)
+    return StageLoss(terms.total, terms.levels, {"t": t_loss})
+
+
+STAGE_LOSSES = {1: stage1_loss, 2: stage2_loss, 3: stage3_loss}
+
+
+def trainable_parameters(model: IBMVS, stage: int) -> list[nn.Parameter]:
+    """Set ``requires_grad`` for ``stage`` (W-Net frozen in stages 1 and 2) and return the
+    parameters to optimise."""
+    for p in model.parameters():
+        p.requires_grad_(True)
+    if stage in (1, 2):
+        for p in model.wnets.parameters():
+            p.requires_grad_(False)
+    return [p for p in model.parameters() if p.requires_grad]
+
+
+class TrainingStep(nn.Module):
+    """The network and one stage's loss as a module: ``forward(batch, rand) -> StageLoss``.
+
+    Wrap this module (not the bare network) in ``DistributedDataParallel``: its ``forward`` runs
+    every parameterised computation of the step.
+    """
+
+    def __init__(self, model: IBMVS, cfg: TrainConfig):
+        super().__init__()
+        self.model = model
+        self.cfg = cfg
+        self.loss_fn = STAGE_LOSSES[cfg.stage]
+
+    def forward(self, batch: dict, rand: torch.Generator) -> StageLoss:
+        return self.loss_fn(self.model, batch, self.cfg, rand)
+
+
+__all__ = [
+    "StageLoss", "stage1_loss", "stage2_loss", "stage3_loss", "STAGE_LOSSES", "TrainingStep",
+    "trainable_parameters", "pick_sources", "check_batch", "GroundTruth",
+]

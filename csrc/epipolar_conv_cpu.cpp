@@ -1,16 +1,21 @@
 // CPU kernels of the fused epipolar deformable convolution (see epipolar_conv.h).
 //
 // Forward: at::parallel_for over the N*H*W output pixels; each pixel computes its geometry once,
-// then for each tap the four bilinear corners, gathers the C channels and accumulates all Cout
-// outputs (weights repacked as [K][C][Cout] so that the innermost loop is contiguous).
-// Backward: at::parallel_for over (n, c) pairs; each pair owns its grad_src plane and a private
-// slice of a [N, C, K, Cout] partial grad_weight buffer (summed over n at the end), so there are no
-// races and the result does not depend on the thread count.
+// then for each tap the four bilinear corners, gathers the C channels from a channels-last copy of
+// the features (one contiguous row per corner) and accumulates all Cout outputs (weights repacked
+// as [K][C][Cout] so that the innermost loop is contiguous).
+// Backward: at::parallel_for over (image n, block of channels) items, as few channel blocks as
+// keep every thread busy; an item owns its grad_src planes and its slice of a [N, C, K, Cout]
+// partial grad_weight buffer (summed over n at the end), so there are no races and the result
+// does not depend on the thread count.
+// Common output-channel counts (4, 8, 16, 32) are compile-time constants so that the innermost
+// loops unroll and vectorise.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
 #include <ATen/Parallel.h>
 
+#include <algorithm>
 #include <vector>
 
 #include "epipolar_conv.h"
@@ -19,38 +24,104 @@
 namespace ibmvs {
 namespace {
 
-constexpr int64_t kGrainPixels = 512;
+constexpr int64_t kGrainPixels = 256;
 
-template <typename scalar_t, typename acc_t>
-void forward_impl(const scalar_t* src, const acc_t* hyp, const acc_t* cams, const acc_t* wpack, const scalar_t* bias,
-                  scalar_t* out, int64_t N, int64_t C, int Hs, int Ws, int H, int W, int64_t Cout, int K) {
+//! Storage of Cout accumulators: a local array (kept in registers) for a compile-time count,
+//! else the heap.
+template <typename acc_t, int FIXED_COUT>
+struct Scratch {
+  acc_t local[FIXED_COUT > 0 ? FIXED_COUT : 1];
+  std::vector<acc_t> heap;
+  acc_t* get(int64_t n) {
+    if constexpr (FIXED_COUT > 0) {
+      return local;
+    } else {
+      heap.resize(n);
+      return heap.data();
+    }
+  }
+};
+
+template <typename acc_t, typename scalar_t>
+inline acc_t bilinear_read(const scalar_t* f, const Bilinear<acc_t>& s) {
+  return s.w[0] * acc_t(f[s.off[0]]) + s.w[1] * acc_t(f[s.off[1]]) + s.w[2] * acc_t(f[s.off[2]]) +
+         s.w[3] * acc_t(f[s.off[3]]);
+}
+
+//! v[c] = sum_q w_q p_q[c] for the four corner rows of an NHWC image (contiguous channels).
+template <typename acc_t>
+inline void gather_channels(acc_t* __restrict__ v, const acc_t* __restrict__ p0, const acc_t* __restrict__ p1,
+                            const acc_t* __restrict__ p2, const acc_t* __restrict__ p3, const Bilinear<acc_t>& s,
+                            int64_t C) {
+  const acc_t w0 = s.w[0], w1 = s.w[1], w2 = s.w[2], w3 = s.w[3];
+  for (int64_t c = 0; c < C; ++c) v[c] = w0 * p0[c] + w1 * p1[c] + w2 * p2[c] + w3 * p3[c];
+}
+
+//! acc[o] += sum_c wk[c][o] v[c]  (wk: [C][Cout] of one tap).
+template <typename acc_t, int FIXED_COUT>
+inline void accumulate_tap(acc_t* __restrict__ acc, const acc_t* __restrict__ wk, const acc_t* __restrict__ v,
+                           int64_t C, int64_t Cout_rt) {
+  if constexpr (FIXED_COUT > 0) {
+    // two register-resident partial sums (even / odd channels) shorten the dependency chains
+    acc_t even[FIXED_COUT] = {};
+    acc_t odd[FIXED_COUT] = {};
+    int64_t c = 0;
+    for (; c + 1 < C; c += 2) {
+      const acc_t v0 = v[c], v1 = v[c + 1];
+      const acc_t* w0 = wk + c * FIXED_COUT;
+      const acc_t* w1 = w0 + FIXED_COUT;
+#pragma GCC unroll 32
+      for (int o = 0; o < FIXED_COUT; ++o) {
+        even[o] += w0[o] * v0;
+        odd[o] += w1[o] * v1;
+      }
+    }
+    if (c < C) {
+      const acc_t v0 = v[c];
+      const acc_t* w0 = wk + c * FIXED_COUT;
+#pragma GCC unroll 32
+      for (int o = 0; o < FIXED_COUT; ++o) even[o] += w0[o] * v0;
+    }
+#pragma GCC unroll 32
+    for (int o = 0; o < FIXED_COUT; ++o) acc[o] += even[o] + odd[o];
+  } else {
+    for (int64_t c = 0; c < C; ++c) {
+      const acc_t vc = v[c];
+      const acc_t* wkc = wk + c * Cout_rt;
+      for (int64_t o = 0; o < Cout_rt; ++o) acc[o] += wkc[o] * vc;
+    }
+  }
+}
+
+//! Forward on channels-last features `src` [N, Hs, Ws, C] (acc_t).
+template <typename scalar_t, typename acc_t, int FIXED_COUT>
+void forward_impl(const acc_t* src, const acc_t* hyp, const acc_t* cams, const acc_t* wpack, const scalar_t* bias,
+                  scalar_t* out, int64_t N, int64_t C, int Hs, int Ws, int H, int W, int64_t Cout_rt, int K) {
+  const int64_t Cout = FIXED_COUT > 0 ? FIXED_COUT : Cout_rt;
   const int64_t HW = int64_t(H) * W;
   const int64_t plane = int64_t(Hs) * Ws;
   at::parallel_for(0, N * HW, kGrainPixels, [&](int64_t begin, int64_t end) {
-    std::vector<acc_t> acc(Cout);
+    Scratch<acc_t, FIXED_COUT> scratch;
+    acc_t* acc = scratch.get(Cout);
+    std::vector<acc_t> samples(C);
+    acc_t* v = samples.data();
     for (int64_t idx = begin; idx < end; ++idx) {
       const int64_t n = idx / HW;
       const int64_t pix = idx - n * HW;
       const int i = static_cast<int>(pix / W);
       const int j = static_cast<int>(pix - int64_t(i) * W);
-      std::fill(acc.begin(), acc.end(), acc_t(0));
+      for (int64_t o = 0; o < Cout; ++o) acc[o] = acc_t(0);
       const EpipolarPoint<acc_t> g =
           epipolar_point<acc_t>(cams + n * kCamStride, acc_t(j) + acc_t(0.5), acc_t(i) + acc_t(0.5), hyp[idx]);
       if (g.in_front) {
-        const scalar_t* base = src + n * C * plane;
+        const acc_t* base = src + n * plane * C;
         for (int k = 0; k < K; ++k) {
           const acc_t off = acc_t(k - kTapCenter);
           Bilinear<acc_t> s;
           if (!bilinear_corners<acc_t>(g.px + off * g.ux, g.py + off * g.uy, Hs, Ws, s)) continue;
-          const acc_t* wk = wpack + int64_t(k) * C * Cout;
-          const scalar_t* f = base;
-          for (int64_t c = 0; c < C; ++c, f += plane) {
-            const acc_t v = s.w[0] * acc_t(f[s.off[0]]) + s.w[1] * acc_t(f[s.off[1]]) +
-                            s.w[2] * acc_t(f[s.off[2]]) + s.w[3] * acc_t(f[s.off[3]]);
-            const acc_t* wkc = wk + c * Cout;
-            acc_t* a = acc.data();
-            for (int64_t o = 0; o < Cout; ++o) a[o] += wkc[o] * v;
-          }
+          gather_channels<acc_t>(v, base + int64_t(s.off[0]) * C, base + int64_t(s.off[1]) * C,
+                                 base + int64_t(s.off[2]) * C, base + int64_t(s.off[3]) * C, s, C);
+          accumulate_tap<acc_t, FIXED_COUT>(acc, wpack + int64_t(k) * C * Cout, v, C, Cout);
         }
       }
       scalar_t* o_ptr = out + n * Cout * HW + pix;
@@ -63,20 +134,26 @@ void forward_impl(const scalar_t* src, const acc_t* hyp, const acc_t* cams, cons
   });
 }
 
-template <typename scalar_t, typename acc_t>
+template <typename scalar_t, typename acc_t, int FIXED_COUT>
 void backward_impl(const scalar_t* grad_out, const scalar_t* src, const acc_t* hyp, const acc_t* cams,
                    const acc_t* wpack, acc_t* grad_src, acc_t* gw_part, int64_t N, int64_t C, int Hs, int Ws, int H,
-                   int W, int64_t Cout, int K) {
+                   int W, int64_t Cout_rt, int K) {
+  const int64_t Cout = FIXED_COUT > 0 ? FIXED_COUT : Cout_rt;
   const int64_t HW = int64_t(H) * W;
   const int64_t plane = int64_t(Hs) * Ws;
-  at::parallel_for(0, N * C, 1, [&](int64_t begin, int64_t end) {
-    std::vector<acc_t> g(Cout);
+  // channel blocks per image: enough items for every thread, as few as possible (each block
+  // recomputes the geometry and the bilinear corners)
+  const int64_t threads = std::max<int64_t>(1, at::get_num_threads());
+  const int64_t blocks = std::min<int64_t>(C, (threads + N - 1) / N);
+  const int64_t per_block = (C + blocks - 1) / blocks;
+  at::parallel_for(0, N * blocks, 1, [&](int64_t begin, int64_t end) {
+    Scratch<acc_t, FIXED_COUT> scratch;
+    acc_t* g = scratch.get(Cout);
     for (int64_t item = begin; item < end; ++item) {
-      const int64_t n = item / C;
-      const int64_t c = item - n * C;
-      const scalar_t* f = src + item * plane;  // (n, c) plane
-      acc_t* gs = grad_src != nullptr ? grad_src + item * plane : nullptr;
-      acc_t* gw = gw_part != nullptr ? gw_part + item * K * Cout : nullptr;  // [K][Cout] of (n, c)
+      const int64_t n = item / blocks;
+      const int64_t c0 = (item - n * blocks) * per_block;
+      const int64_t c1 = std::min<int64_t>(C, c0 + per_block);
+      if (c0 >= c1) continue;
       const scalar_t* go = grad_out + n * Cout * HW;
       const acc_t* cam = cams + n * kCamStride;
       for (int64_t pix = 0; pix < HW; ++pix) {
@@ -95,18 +172,21 @@ void backward_impl(const scalar_t* grad_out, const scalar_t* src, const acc_t* h
           const acc_t off = acc_t(k - kTapCenter);
           Bilinear<acc_t> s;
           if (!bilinear_corners<acc_t>(geo.px + off * geo.ux, geo.py + off * geo.uy, Hs, Ws, s)) continue;
-          if (gw != nullptr) {
-            const acc_t v = s.w[0] * acc_t(f[s.off[0]]) + s.w[1] * acc_t(f[s.off[1]]) +
-                            s.w[2] * acc_t(f[s.off[2]]) + s.w[3] * acc_t(f[s.off[3]]);
-            acc_t* gwk = gw + int64_t(k) * Cout;
-            for (int64_t o = 0; o < Cout; ++o) gwk[o] += g[o] * v;
-          }
-          if (gs != nullptr) {
-            const acc_t* wkc = wpack + (int64_t(k) * C + c) * Cout;
-            acc_t tsum = 0;
-            for (int64_t o = 0; o < Cout; ++o) tsum += g[o] * wkc[o];
-            for (int q = 0; q < 4; ++q) {
-              if (s.w[q] != acc_t(0)) gs[s.off[q]] += s.w[q] * tsum;
+          for (int64_t c = c0; c < c1; ++c) {
+            const int64_t nc = n * C + c;
+            if (gw_part != nullptr) {
+              const acc_t v = bilinear_read<acc_t>(src + nc * plane, s);
+              acc_t* gwk = gw_part + (nc * K + k) * Cout;  // [N, C, K, Cout]
+              for (int64_t o = 0; o < Cout; ++o) gwk[o] += g[o] * v;
+            }
+            if (grad_src != nullptr) {
+              const acc_t* wkc = wpack + (int64_t(k) * C + c) * Cout;
+              acc_t tsum = 0;
+              for (int64_t o = 0; o < Cout; ++o) tsum += g[o] * wkc[o];
+              acc_t* gs = grad_src + nc * plane;
+              for (int q = 0; q < 4; ++q) {
+                if (s.w[q] != acc_t(0)) gs[s.off[q]] += s.w[q] * tsum;
+              }
             }
           }
         }
@@ -120,6 +200,15 @@ at::Tensor pack_weight(const at::Tensor& weight, at::ScalarType acc) {
   return weight.to(acc).permute({2, 1, 0}).contiguous();
 }
 
+#define IBMVS_COUT_SWITCH(cout, ...)                                     \
+  switch (cout) {                                                        \
+    case 4: { constexpr int FIXED = 4; __VA_ARGS__(); break; }           \
+    case 8: { constexpr int FIXED = 8; __VA_ARGS__(); break; }           \
+    case 16: { constexpr int FIXED = 16; __VA_ARGS__(); break; }         \
+    case 32: { constexpr int FIXED = 32; __VA_ARGS__(); break; }         \
+    default: { constexpr int FIXED = 0; __VA_ARGS__(); break; }          \
+  }
+
 }  // namespace
 
 void epipolar_conv_forward_cpu(const at::Tensor& src, const at::Tensor& hyp, const at::Tensor& cams,
@@ -131,9 +220,14 @@ void epipolar_conv_forward_cpu(const at::Tensor& src, const at::Tensor& hyp, con
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, src.scalar_type(), "epipolar_conv_forward_cpu", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     const at::Tensor wpack = pack_weight(weight, hyp.scalar_type());
-    forward_impl<scalar_t, acc_t>(src.data_ptr<scalar_t>(), hyp.data_ptr<acc_t>(), cams.data_ptr<acc_t>(),
-                                  wpack.data_ptr<acc_t>(), bias.defined() ? bias.data_ptr<scalar_t>() : nullptr,
-                                  out.data_ptr<scalar_t>(), N, C, Hs, Ws, H, W, Cout, K);
+    // channels-last copy in the accumulation dtype: each bilinear corner is one contiguous row
+    const at::Tensor src_nhwc = src.permute({0, 2, 3, 1}).to(hyp.scalar_type()).contiguous();
+    IBMVS_COUT_SWITCH(Cout, [&] {
+      forward_impl<scalar_t, acc_t, FIXED>(src_nhwc.data_ptr<acc_t>(), hyp.data_ptr<acc_t>(), cams.data_ptr<acc_t>(),
+                                           wpack.data_ptr<acc_t>(),
+                                           bias.defined() ? bias.data_ptr<scalar_t>() : nullptr,
+                                           out.data_ptr<scalar_t>(), N, C, Hs, Ws, H, W, Cout, K);
+    });
   });
 }
 
@@ -149,11 +243,13 @@ void epipolar_conv_backward_cpu(const at::Tensor& grad_out, const at::Tensor& sr
     const at::Tensor wpack = pack_weight(weight, hyp.scalar_type());
     at::Tensor gw_part;
     if (grad_weight.defined()) gw_part = at::zeros({N, C, K, Cout}, hyp.options());
-    backward_impl<scalar_t, acc_t>(grad_out.data_ptr<scalar_t>(), src.data_ptr<scalar_t>(), hyp.data_ptr<acc_t>(),
-                                   cams.data_ptr<acc_t>(), wpack.data_ptr<acc_t>(),
-                                   grad_src.defined() ? grad_src.data_ptr<acc_t>() : nullptr,
-                                   gw_part.defined() ? gw_part.data_ptr<acc_t>() : nullptr, N, C, Hs, Ws, H, W,
-                                   Cout, K);
+    IBMVS_COUT_SWITCH(Cout, [&] {
+      backward_impl<scalar_t, acc_t, FIXED>(grad_out.data_ptr<scalar_t>(), src.data_ptr<scalar_t>(),
+                                            hyp.data_ptr<acc_t>(), cams.data_ptr<acc_t>(), wpack.data_ptr<acc_t>(),
+                                            grad_src.defined() ? grad_src.data_ptr<acc_t>() : nullptr,
+                                            gw_part.defined() ? gw_part.data_ptr<acc_t>() : nullptr, N, C, Hs, Ws,
+                                            H, W, Cout, K);
+    });
     if (grad_weight.defined()) grad_weight.add_(gw_part.sum(0).permute({2, 0, 1}));  // [C,K,Cout] -> [Cout,C,K]
   });
 }

@@ -116,24 +116,42 @@ __global__ void __launch_bounds__(kThreads)
   }
 }
 
-//! Sums v[0..TILE) over the 32 lanes of a warp. On return every lane holds in v[0] the total of
-//! entry `which` (its index); the lanes with lane % (32 / TILE) == 0 hold distinct entries.
+//! One stage of warp_sum_many: lanes with bit OFF keep the upper HALF entries, the others the
+//! lower ones, each adding its partner's copy (lane ^ OFF); then the next stage on HALF entries.
+template <typename acc_t, int HALF, int OFF>
+struct WarpSumStage {
+  template <int N>
+  static __device__ __forceinline__ void run(acc_t (&v)[N], int lane, int& which) {
+    const bool upper = (lane & OFF) != 0;
+#pragma unroll
+    for (int q = 0; q < HALF; ++q) {
+      const acc_t keep = upper ? v[q + HALF] : v[q];
+      const acc_t send = upper ? v[q] : v[q + HALF];
+      v[q] = keep + __shfl_xor_sync(kFullMask, send, OFF);
+    }
+    if (upper) which += HALF;
+    WarpSumStage<acc_t, HALF / 2, OFF / 2>::run(v, lane, which);
+  }
+};
+
+//! Once one entry is left: a plain butterfly over the remaining lane bits.
+template <typename acc_t, int OFF>
+struct WarpSumStage<acc_t, 0, OFF> {
+  template <int N>
+  static __device__ __forceinline__ void run(acc_t (&v)[N], int, int&) {
+#pragma unroll
+    for (int off = OFF; off >= 1; off /= 2) v[0] += __shfl_xor_sync(kFullMask, v[0], off);
+  }
+};
+
+//! Sums v[0..TILE) over the 32 lanes of a warp with TILE - 1 + 5 - log2(TILE) shuffles. On
+//! return every lane holds in v[0] the warp total of entry `which`; the lanes with
+//! lane % (32 / TILE) == 0 hold distinct entries (all TILE of them).
 template <typename acc_t, int TILE>
 __device__ __forceinline__ void warp_sum_many(acc_t (&v)[TILE], int lane, int& which) {
+  static_assert(TILE >= 1 && TILE <= 32 && (TILE & (TILE - 1)) == 0, "TILE must be a power of two <= 32");
   which = 0;
-  int off = 16;
-#pragma unroll
-  for (int half = TILE / 2; half >= 1; half /= 2, off /= 2) {
-    const bool upper = (lane & off) != 0;
-#pragma unroll
-    for (int q = 0; q < half; ++q) {
-      const acc_t keep = upper ? v[q + half] : v[q];
-      const acc_t send = upper ? v[q] : v[q + half];
-      v[q] = keep + __shfl_xor_sync(kFullMask, send, off);
-    }
-    if (upper) which += half;
-  }
-  for (; off >= 1; off /= 2) v[0] += __shfl_xor_sync(kFullMask, v[0], off);
+  WarpSumStage<acc_t, TILE / 2, 16>::run(v, lane, which);
 }
 
 template <typename scalar_t, typename acc_t, int TILE, bool NEED_SRC, bool NEED_W>
@@ -248,15 +266,21 @@ at::Tensor unpack_weight(const at::Tensor& packed, int64_t Cout) {
   return packed.permute({0, 3, 2, 1}).reshape({tiles * tile, C, K}).narrow(0, 0, Cout);
 }
 
+//! Raises the kernel's dynamic shared-memory limit when `bytes` (plus the static camera array)
+//! would not fit the default 48 KiB.
 template <typename Kernel>
 void allow_shared_memory(Kernel kernel, size_t bytes) {
-  if (bytes > 48 * 1024) {
+  if (bytes + kCamStride * sizeof(double) > 48 * 1024) {
     C10_CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, int(bytes)));
   }
 }
 
+//! Dynamic shared memory a block may use: at most 100 KiB (two resident blocks per multiprocessor
+//! at least) and what the device allows.
 size_t shared_limit(int device) {
-  return size_t(device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin, device)) - kCamStride * sizeof(double);
+  const size_t optin =
+      size_t(device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin, device)) - kCamStride * sizeof(double);
+  return std::min<size_t>(optin, 100 * 1024);
 }
 
 #define IBMVS_TILE_SWITCH(tile, ...)                                  \
@@ -312,7 +336,7 @@ void epipolar_conv_backward_cuda(const at::Tensor& grad_out, const at::Tensor& s
   TORCH_CHECK(N <= 65535, "epipolar_deform_conv (CUDA): at most 65535 pairs per call, got ", N);
   const size_t acc_bytes = hyp.element_size();
   const int buffers = int(need_src) + int(need_w);
-  const int tile = choose_tile(Cout, C, K, acc_bytes, buffers, std::min<size_t>(shared_limit(device), 100 * 1024));
+  const int tile = choose_tile(Cout, C, K, acc_bytes, buffers, shared_limit(device));
   TORCH_CHECK(tile > 0, "epipolar_deform_conv (CUDA): C = ", C, " input channels do not fit in shared memory");
   const at::Tensor wpack = pack_weight(weight, tile, hyp.scalar_type());
   const int64_t tiles = (Cout + tile - 1) / tile;

@@ -7,6 +7,16 @@
 #include "epipolar_conv.h"
 #include "update_entropy.h"
 
+// setup.py defines IBMVS_SOURCE_DIGEST (x + digest of csrc/) so that ibmvs/ops/_ext.py can tell a
+// stale prebuilt module from a current one; JIT builds are keyed by their cache folder instead.
+#define IBMVS_STRINGIFY2(x) #x
+#define IBMVS_STRINGIFY(x) IBMVS_STRINGIFY2(x)
+#ifdef IBMVS_SOURCE_DIGEST
+#define IBMVS_SOURCE_DIGEST_STR IBMVS_STRINGIFY(IBMVS_SOURCE_DIGEST)
+#else
+#define IBMVS_SOURCE_DIGEST_STR ""
+#endif
+
 namespace {
 bool has_cuda() {
 #ifdef IBMVS_WITH_CUDA
@@ -20,6 +30,7 @@ bool has_cuda() {
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.doc() = "IB-MVS hot-path ops: fused epipolar deformable convolution, hypothesis update, entropy";
   m.attr("torch_version") = std::to_string(TORCH_VERSION_MAJOR) + "." + std::to_string(TORCH_VERSION_MINOR);
+  m.attr("source_digest") = std::string(IBMVS_SOURCE_DIGEST_STR);
   m.def("has_cuda", &has_cuda, "Whether the CUDA kernels were compiled in");
   m.def("epipolar_deform_conv_forward", &ibmvs::epipolar_deform_conv_forward,
         "Fused epipolar deformable convolution -> [N, Cout, H, W]", py::arg("src_feat"), py::arg("inv_depth"),

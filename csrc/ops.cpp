@@ -1,5 +1,6 @@
 // Device dispatch and argument checks of the compiled ops (no Python here: the C++ test links it).
 #include <ATen/ATen.h>
+#include <c10/core/impl/LocalDispatchKeySet.h>
 
 #include <string>
 
@@ -78,6 +79,9 @@ ConvDims check_conv_args(const at::Tensor& src, const at::Tensor& inv_depth, con
 at::Tensor epipolar_cameras(const at::Tensor& K_ref_inv, const at::Tensor& K_src, const at::Tensor& R,
                             const at::Tensor& t, at::ScalarType dtype) {
   const int64_t N = K_src.size(0);
+  // exact dtype whatever autocast region the op is called from (autocast would turn the matmuls
+  // into bfloat16 / float16 ones)
+  const c10::impl::ExcludeDispatchKeyGuard no_autocast(c10::autocast_dispatch_keyset);
   // the same product order as the reference: (K_src R) K_ref^-1, and K_src t
   const at::Tensor Ks = K_src.to(dtype);
   const at::Tensor M = at::matmul(at::matmul(Ks, R.to(dtype)), K_ref_inv.to(dtype));

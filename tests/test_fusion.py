@@ -14,6 +14,7 @@ from ibmvs.errors import IbmvsError
 from ibmvs.fusion import (
     DEFAULT_PRESET,
     FusionConfig,
+    Visibility,
     check_geometric_consistency,
     fuse_point_cloud,
     normals_from_depth,
@@ -224,7 +225,8 @@ def test_sample_depth_is_exact_for_planes_and_respects_validity():
     np.testing.assert_allclose(d.numpy(), 1.0 / (0.3 + 0.01 * uv[:, 0] - 0.02 * uv[:, 1]), rtol=1e-12)
     # nearest: the pixel the position lies in
     d, ok = sample_depth(depth, torch.tensor(uv), "nearest")
-    np.testing.assert_array_equal(d.numpy(), (1.0 / inv)[np.floor(uv[:, 1]).astype(int), np.floor(uv[:, 0]).astype(int)])
+    rows, cols = np.floor(uv[:, 1]).astype(int), np.floor(uv[:, 0]).astype(int)
+    np.testing.assert_array_equal(d.numpy(), (1.0 / inv)[rows, cols])
     # outside the image, NaN positions and invalid taps are not ok
     probe = torch.tensor([[-0.01, 3.0], [7.0, 3.0], [3.0, 6.0], [float("nan"), 1.0], [1.9, 1.9], [2.6, 2.6]])
     holed = depth.clone()
@@ -383,7 +385,8 @@ def test_cloud_normals_are_world_frame(scene):
 # ----------------------------------------------------------------------------- (d) monotonic thresholds
 def test_thresholds_act_monotonically(scene):
     g = np.random.default_rng(3)
-    noisy = torch.tensor(scene["depth64"] * (1 + 0.003 * g.standard_normal(scene["depth64"].shape)), dtype=torch.float32)
+    noise = 0.003 * g.standard_normal(scene["depth64"].shape)
+    noisy = torch.tensor(scene["depth64"] * (1 + noise), dtype=torch.float32)
     masks = [run_check(scene, depths=noisy, min_consistent_views=s, reproj_error=0.5)[0] for s in (1, 2, 3)]
     for loose, strict in zip(masks, masks[1:]):
         assert not (strict & ~loose).any() and strict.sum() < loose.sum()
@@ -420,6 +423,13 @@ def test_visibility_lists_reference_and_agreeing_views(scene):
             assert abs(d_s[0] - p[2]) < 0.01 * p[2]
     counts, flat = cloud.visibility_flat()
     assert counts.sum() == len(flat) and (flat[: counts[0]] == cloud.visibility[0]).all()
+    as_list = list(cloud.visibility)
+    assert len(as_list) == len(cloud) and (as_list[-1] == cloud.visibility[-1]).all()
+    assert all((a == b).all() for a, b in zip(as_list[5:9], cloud.visibility[5:9]))
+    with pytest.raises(IndexError):
+        cloud.visibility[len(cloud)]
+    with pytest.raises(ValueError):
+        Visibility(np.array([2, 1]), np.array([0, 1], dtype=np.uint32))
 
 
 # ----------------------------------------------------------------------------- (f) confidence

@@ -272,7 +272,8 @@ def test_ply_optional_fields_and_foreign_files(tmp_path: Path) -> None:
     write_point_cloud(tmp_path / "empty.ply", np.zeros((0, 3)))
     assert read_point_cloud(tmp_path / "empty.ply")["xyz"].shape == (0, 3)
     # big-endian doubles with an extra element, written by plyfile directly
-    vertices = np.array([(1.5, 2.5, 3.5, 9), (4.0, 5.0, 6.0, 8)], dtype=[("x", ">f8"), ("y", ">f8"), ("z", ">f8"), ("q", "u1")])
+    dtype = [("x", ">f8"), ("y", ">f8"), ("z", ">f8"), ("q", "u1")]
+    vertices = np.array([(1.5, 2.5, 3.5, 9), (4.0, 5.0, 6.0, 8)], dtype=dtype)
     faces = np.array([([0, 1, 1],)], dtype=[("vertex_indices", "O")])
     PlyData(
         [PlyElement.describe(vertices, "vertex"), PlyElement.describe(faces, "face")], byte_order=">"

@@ -12,12 +12,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image as PILImage
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ibmvs.errors import FormatError, InputError
 from ibmvs.io.colmap import (
-    CAMERA_MODELS,
     Camera,
     Image,
     Point3D,
@@ -31,6 +31,7 @@ from ibmvs.io.colmap import (
     write_model,
 )
 from ibmvs.io.dense import read_dense_map, write_dense_map
+from ibmvs.io.images import image_size, load_image
 from ibmvs.io.mvsnet import read_cam_txt, read_pair_txt, write_cam_txt, write_pair_txt
 from ibmvs.io.pfm import read_pfm, write_pfm
 from ibmvs.io.ply import read_point_cloud, read_vis, write_point_cloud, write_vis
@@ -50,14 +51,16 @@ def _small_model() -> SparseModel:
         4: Camera(4, "OPENCV", 64, 48, np.array([50.0, 51.0, 32.0, 24.0, 0.01, -0.02, 0.001, 0.0])),
         2: Camera(2, "SIMPLE_RADIAL", 64, 48, np.array([50.0, 32.0, 24.0, -0.03])),
     }
+    q1, q2, q3 = np.array([1.0, 0, 0, 0]), np.array([0.6, 0.8, 0, 0]), np.array([0, 0, 1.0, 0])
     images = {
-        9: Image(9, np.array([1.0, 0, 0, 0]), np.zeros(3), 1, "a.jpg", rng.random((4, 2)) * 60, np.array([0, -1, 1, -1])),
-        3: Image(3, np.array([0.6, 0.8, 0, 0]), np.ones(3), 4, "sub/b.jpg", rng.random((3, 2)) * 60, np.array([1, 0, -1])),
-        5: Image(5, np.array([0, 0, 1.0, 0]), np.ones(3), 2, "c.jpg"),
+        9: Image(9, q1, np.zeros(3), 1, "a.jpg", rng.random((4, 2)) * 60, np.array([0, -1, 1, -1])),
+        3: Image(3, q2, np.ones(3), 4, "sub/b.jpg", rng.random((3, 2)) * 60, np.array([1, 0, -1])),
+        5: Image(5, q3, np.ones(3), 2, "c.jpg"),
     }
+    rgb = np.array([1, 2, 3], np.uint8)
     points = {
-        0: Point3D(0, np.array([0.1, 0.2, 3.0]), np.array([1, 2, 3], np.uint8), 0.5, np.array([9, 3]), np.array([0, 1])),
-        1: Point3D(1, np.array([1.0, -1.0, 4.0]), np.array([9, 8, 7], np.uint8), 0.25, np.array([9, 3]), np.array([2, 0])),
+        0: Point3D(0, np.array([0.1, 0.2, 3.0]), rgb, 0.5, np.array([9, 3]), np.array([0, 1])),
+        1: Point3D(1, np.array([1.0, -1.0, 4.0]), rgb, 0.25, np.array([9, 3]), np.array([2, 0])),
     }
     return SparseModel(cameras, images, points)
 
@@ -81,8 +84,13 @@ def samples(tmp_path_factory) -> dict[str, bytes]:
     write_vis(root / "fused.ply.vis", [np.array([0, 2], np.uint32), np.array([], np.uint32), np.array([1], np.uint32)])
     write_cam_txt(root / "cam.txt", np.eye(4), np.array([[50, 0, 32], [0, 50, 24], [0, 0, 1.0]]), 0.5, 10.0)
     write_pair_txt(root / "pair.txt", [(0, [(1, 0.5), (2, 0.25)]), (1, [(0, 0.5)]), (2, [])])
+    pixels = rng.integers(0, 256, (6, 8, 3)).astype(np.uint8)
+    PILImage.fromarray(pixels).save(root / "img.png")
+    PILImage.fromarray(pixels).save(root / "img.jpg", quality=90)
+    PILImage.fromarray(pixels[:, :, 0].astype(np.uint16) * 257).save(root / "img.tif")
     files = {f"{d}/{n}.{d}": root / d / f"{n}.{d}" for d in ("bin", "txt") for n in ("cameras", "images", "points3D")}
-    for name in ("grey.pfm", "rgb.pfm", "depth.bin", "normal.bin", "bin.ply", "ascii.ply", "fused.ply.vis", "cam.txt", "pair.txt"):
+    for name in ("grey.pfm", "rgb.pfm", "depth.bin", "normal.bin", "bin.ply", "ascii.ply", "fused.ply.vis",
+                 "cam.txt", "pair.txt", "img.png", "img.jpg", "img.tif"):
         files[name] = root / name
     return {key: path.read_bytes() for key, path in files.items()}
 
@@ -103,6 +111,10 @@ CASES = [
     ("fused.ply.vis", read_vis),
     ("cam.txt", read_cam_txt),
     ("pair.txt", read_pair_txt),
+    ("img.png", load_image),
+    ("img.jpg", load_image),
+    ("img.tif", load_image),
+    ("img.tif", image_size),
 ]
 
 _TOKENS = ["", "-1", "0", "nan", "inf", "-inf", "1e999", "abc", "18446744073709551615", "4294967295",
@@ -139,7 +151,7 @@ def mutations(draw, data: bytes) -> bytes:
     return b"".join(tokens)
 
 
-@pytest.mark.parametrize(("sample", "reader"), CASES, ids=[c[0] for c in CASES])
+@pytest.mark.parametrize(("sample", "reader"), CASES, ids=[f"{c[0]}-{c[1].__name__}" for c in CASES])
 @FUZZ
 @given(data=st.data())
 def test_corrupted_files_give_clean_errors(samples, tmp_path_factory, sample: str, reader, data) -> None:
@@ -156,9 +168,9 @@ def test_corrupted_files_give_clean_errors(samples, tmp_path_factory, sample: st
         assert "\n" not in message and str(path) in message, message
 
 
-@pytest.mark.parametrize(("sample", "reader"), CASES, ids=[c[0] for c in CASES])
-def test_unmutated_samples_parse_and_every_truncation_fails_cleanly(samples, tmp_path, sample: str, reader) -> None:
-    """The valid sample reads; every strict prefix (at most 400 of them) fails cleanly or reads."""
+@pytest.mark.parametrize(("sample", "reader"), CASES, ids=[f"{c[0]}-{c[1].__name__}" for c in CASES])
+def test_samples_parse_and_truncations_give_clean_errors(samples, tmp_path, sample: str, reader) -> None:
+    """The valid sample reads; every strict prefix (at most 400 of them) reads or fails cleanly."""
     path = tmp_path / Path(sample).name
     data = samples[sample]
     path.write_bytes(data)

@@ -59,6 +59,9 @@ TRAIN_SEED_BASE = 10**6
 #: Distance between the training streams of two values of ``seed``.
 SEED_STRIDE = 10**9
 
+#: The entries of every sample dict.
+SAMPLE_KEYS = ("ref_image", "src_images", "ref_K", "src_K", "rel_R", "rel_t", "ref_depth", "depth_min", "depth_max")
+
 STRIDE = 16  # image sizes must be multiples of this (the network's stride)
 
 
@@ -92,7 +95,7 @@ def synthetic_sample(kind: str, scene_seed: int, num_src: int, width: int, heigh
 
     g = torch.Generator().manual_seed(int(scene_seed))
     s = sample_training_batch(kind, num_src, width, height, g, device)
-    return {k: torch.as_tensor(v, dtype=torch.float32, device=device) for k, v in s.items()}
+    return {k: torch.as_tensor(s[k], dtype=torch.float32, device=device) for k in SAMPLE_KEYS}
 
 
 class SyntheticDataset(Dataset):

@@ -6,7 +6,7 @@
 * :mod:`.diagnostics` — what was kept and which threshold rejected the rest.
 * :mod:`.cloud` — :func:`fuse_point_cloud`: points, normals, colours and visibility.
 """
-from ibmvs.fusion.cloud import FusedCloud, fuse_point_cloud
+from ibmvs.fusion.cloud import FusedCloud, Visibility, fuse_point_cloud
 from ibmvs.fusion.config import DEFAULT_PRESET, PAPER_PRESETS, FusionConfig
 from ibmvs.fusion.consistency import check_geometric_consistency, sample_depth
 from ibmvs.fusion.diagnostics import FusionDiagnostics
@@ -18,6 +18,7 @@ __all__ = [
     "FusedCloud",
     "FusionConfig",
     "FusionDiagnostics",
+    "Visibility",
     "check_geometric_consistency",
     "fuse_point_cloud",
     "normals_from_depth",

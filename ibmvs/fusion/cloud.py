@@ -2,7 +2,8 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Optional, Sequence, Tuple
+from collections.abc import Sequence
+from typing import Optional, Tuple
 
 import numpy as np
 import torch
@@ -11,6 +12,40 @@ from ibmvs.fusion.config import FusionConfig
 from ibmvs.fusion.consistency import consistency_views
 from ibmvs.fusion.diagnostics import FusionDiagnostics
 from ibmvs.fusion.normals import normals_from_depth
+from ibmvs.geometry import backproject, camera_center, pixel_centers, transform
+
+
+class Visibility(Sequence):
+    """Per-point lists of view indices, stored flat (a list of millions of small arrays would cost
+    seconds and ~100 bytes per point). Behaves as a read-only list of ``uint32`` arrays.
+
+    Args:
+        counts: ``[N]`` number of views of each point.
+        indices: ``[sum(counts)]`` uint32 view indices, point after point.
+    """
+
+    def __init__(self, counts: np.ndarray, indices: np.ndarray):
+        self.counts = np.asarray(counts, dtype=np.uint32)
+        self.indices = np.asarray(indices, dtype=np.uint32)
+        self.offsets = np.zeros(len(self.counts) + 1, dtype=np.int64)
+        np.cumsum(self.counts, out=self.offsets[1:])
+        if self.offsets[-1] != len(self.indices):
+            raise ValueError(f"Visibility: counts sum to {self.offsets[-1]} but there are {len(self.indices)} indices")
+
+    def __len__(self) -> int:
+        return len(self.counts)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        if i < 0:
+            i += len(self)
+        if not 0 <= i < len(self):
+            raise IndexError(f"visibility index {i} out of range for {len(self)} points")
+        return self.indices[self.offsets[i] : self.offsets[i + 1]]
+
+    def __iter__(self):
+        return (self.indices[a:b] for a, b in zip(self.offsets[:-1], self.offsets[1:]))
 
 
 @dataclass
@@ -28,8 +63,9 @@ class FusedCloud:
     #: ``[N, 3]`` uint8 colour of the reference pixel.
     rgb: np.ndarray
     #: Per point, uint32 view indices: the reference view, then the agreeing source views in the
-    #: order of its ``neighbours`` list (what ``fused.ply.vis`` stores).
-    visibility: List[np.ndarray]
+    #: order of its ``neighbours`` list (what ``fused.ply.vis`` stores). A list-like
+    #: :class:`Visibility`; ``visibility_flat()`` gives the arrays for writing.
+    visibility: Visibility
     #: ``[V, H, W]`` bool: kept pixels of each view.
     per_view_masks: np.ndarray
     #: ``[V, H, W]`` float32 fused depth of kept pixels, 0 elsewhere.
@@ -44,9 +80,7 @@ class FusedCloud:
 
     def visibility_flat(self) -> Tuple[np.ndarray, np.ndarray]:
         """``(counts [N] uint32, indices [sum(counts)] uint32)``: the visibility lists concatenated."""
-        counts = np.fromiter((len(v) for v in self.visibility), dtype=np.uint32, count=len(self.visibility))
-        indices = np.concatenate(self.visibility).astype(np.uint32) if self.visibility else np.zeros(0, np.uint32)
-        return counts, indices
+        return self.visibility.counts, self.visibility.indices
 
 
 def fuse_point_cloud(
@@ -80,9 +114,10 @@ def fuse_point_cloud(
     Returns:
         :class:`FusedCloud`.
     """
-    V, H, W = depths.shape if torch.is_tensor(depths) and depths.dim() == 3 else (None, None, None)
-    if V is None:
-        raise ValueError(f"fuse_point_cloud: depths must be a [V, H, W] tensor, got {getattr(depths, 'shape', type(depths))}")
+    if not torch.is_tensor(depths) or depths.dim() != 3:
+        got = tuple(depths.shape) if torch.is_tensor(depths) else type(depths).__name__
+        raise ValueError(f"fuse_point_cloud: depths must be a [V, H, W] tensor, got {got}")
+    V, H, W = depths.shape
     images = torch.as_tensor(images)
     if tuple(images.shape) != (V, 3, H, W):
         raise ValueError(f"fuse_point_cloud: images must be [{V}, 3, {H}, {W}], got {tuple(images.shape)}")
@@ -90,21 +125,24 @@ def fuse_point_cloud(
     K64 = torch.as_tensor(Ks).detach().to("cpu", torch.float64)
     R64 = torch.as_tensor(Rs).detach().to("cpu", torch.float64)
     t64 = torch.as_tensor(ts).detach().to("cpu", torch.float64)
-    uv_all = np.stack(np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5, indexing="xy"), -1).reshape(-1, 2)
+    K_inv64 = torch.linalg.inv(K64)
+    C64 = camera_center(R64, t64)  # [V, 3]
+    uv_all = pixel_centers(H, W, dtype=torch.float64).reshape(H * W, 2)
 
     xyz, normals, rgb, vis_rows, vis_counts, masks, fused_maps, per_view, diags = [], [], [], [], [], [], [], [], []
     for r, view in enumerate(views):
         mask = view.mask.reshape(-1)
         idx = torch.nonzero(mask).squeeze(1)  # ascending: row-major order
-        d = view.fused_depth.reshape(-1)[idx].detach().to("cpu", torch.float64).numpy()
-        # world point: X = R^T (d K^-1 [u, v, 1] - t)
-        rays = np.concatenate([uv_all[idx.cpu().numpy()], np.ones((len(idx), 1))], 1) @ np.linalg.inv(K64[r].numpy()).T
-        X_cam = rays * d[:, None]
-        xyz.append(((X_cam - t64[r].numpy()) @ R64[r].numpy()).astype(np.float32))
+        idx_cpu = idx.cpu()
+        d = view.fused_depth.reshape(-1)[idx].detach().to("cpu", torch.float64)
+        # world point: X = R^T X_cam + C, X_cam = d K^-1 [u, v, 1]
+        X_cam = backproject(uv_all[idx_cpu].unsqueeze(0), d.unsqueeze(0), K_inv64[r : r + 1])
+        X = transform(X_cam, R64[r].T.unsqueeze(0), C64[r].unsqueeze(0))[0]
+        xyz.append(X.numpy().astype(np.float32))
 
         n_cam = normals_from_depth(_as_float(depths[r]), K64[r], max_angle_deg=cfg.edge_angle_deg)
-        n_cam = n_cam.reshape(-1, 3)[idx].detach().to("cpu", torch.float64).numpy()
-        normals.append((n_cam @ R64[r].numpy()).astype(np.float32))  # rows: (R^T n)^T = n^T R
+        n_cam = n_cam.reshape(-1, 3)[idx].detach().to("cpu", torch.float64)
+        normals.append((n_cam @ R64[r]).numpy().astype(np.float32))  # rows: (R^T n)^T = n^T R
 
         img = images[r].reshape(3, -1)[:, idx.to(images.device)].T.detach().cpu()
         if img.dtype == torch.uint8:
@@ -126,9 +164,7 @@ def fuse_point_cloud(
         per_view.append(len(idx))
         diags.append(view.diagnostics)
 
-    counts = np.concatenate(vis_counts) if vis_counts else np.zeros(0, np.int64)
-    flat = np.concatenate(vis_rows) if vis_rows else np.zeros(0, np.uint32)
-    visibility = np.split(flat, np.cumsum(counts)[:-1]) if len(counts) else []
+    visibility = Visibility(np.concatenate(vis_counts), np.concatenate(vis_rows))
     return FusedCloud(
         xyz=np.concatenate(xyz).reshape(-1, 3),
         normals=np.concatenate(normals).reshape(-1, 3),

@@ -98,7 +98,8 @@ class FusionConfig:
         """Raises :class:`IbmvsError` (one line naming the setting) when a value is unusable."""
         if isinstance(self.min_consistent_views, bool) or not isinstance(self.min_consistent_views, numbers.Integral) \
                 or self.min_consistent_views < 1:
-            raise IbmvsError(f"fusion min_consistent_views (S_g) must be an integer >= 1, got {self.min_consistent_views!r}")
+            raise IbmvsError("fusion min_consistent_views (S_g) must be an integer >= 1, "
+                             f"got {self.min_consistent_views!r}")
         for name in ("reproj_error", "rel_depth_error"):
             value = getattr(self, name)
             if not _is_number(value) or not math.isfinite(value) or value <= 0:
@@ -107,7 +108,8 @@ class FusionConfig:
         if thr is not None and (not _is_number(thr) or not math.isfinite(thr)):
             raise IbmvsError(f"fusion confidence_threshold must be a finite number or None, got {thr!r}")
         if self.interpolation not in INTERPOLATIONS:
-            raise IbmvsError(f"fusion interpolation must be one of {', '.join(INTERPOLATIONS)}, got {self.interpolation!r}")
+            raise IbmvsError(f"fusion interpolation must be one of {', '.join(INTERPOLATIONS)}, "
+                             f"got {self.interpolation!r}")
         a = self.edge_angle_deg
         if not _is_number(a) or not 0 < a < 90:
             raise IbmvsError(f"fusion edge_angle_deg must be in (0, 90), got {a!r}")

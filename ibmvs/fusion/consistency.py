@@ -117,7 +117,7 @@ def _iter_views(depths, K, K_inv, R64, t64, neighbours, cfg, confidences):
 
         zeros = torch.zeros(H * W, dtype=torch.int32, device=device)
         n_vis, n_rep, n_dep, n_agree = zeros.clone(), zeros.clone(), zeros.clone(), zeros.clone()
-        depth_sum = d_r * 1.001
+        depth_sum = d_r.clone()
         agree = torch.zeros((len(srcs), H * W), dtype=torch.bool, device=device)
         pair_counts = torch.zeros(4, dtype=torch.int64, device=device)  # not visible, reproj, depth, agree
         for k, s in enumerate(srcs):
@@ -245,5 +245,6 @@ def _check_inputs(depths, Ks, Rs, ts, neighbours, confidences):
     for r, srcs in enumerate(neighbours):
         srcs = [int(s) for s in srcs]
         if any(s < 0 or s >= V or s == r for s in srcs) or len(set(srcs)) != len(srcs):
-            raise ValueError(f"fusion: neighbours[{r}] = {srcs} must be distinct view indices in [0, {V}) other than {r}")
+            raise ValueError(f"fusion: neighbours[{r}] = {srcs} must be distinct view indices in [0, {V}) "
+                             f"other than {r}")
     return depths, Ks, Rs, ts, confidences

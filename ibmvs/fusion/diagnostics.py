@@ -102,16 +102,15 @@ class FusionDiagnostics:
         s_g = f" S_g={cfg.min_consistent_views}" if cfg is not None else " S_g"
         conf = f" {cfg.confidence_threshold}" if cfg is not None else ""
         hint = {
-            "invalid_depth": "the depth maps themselves are empty (invalid depth)",
-            "low_confidence": f"the confidence threshold{conf} (lower it or disable it)",
-            "not_visible": f"too few source views see the points for{s_g} (lower S_g or use more source views)",
-            "reproj_error": f"the reprojection-error threshold{g} (raise g)",
-            "depth_error": f"the relative depth-error threshold{rel} (raise it)",
-            "reproj_and_depth_error": f"both the reprojection threshold{g} and the depth threshold{rel} "
+            "invalid_depth": "have no depth (invalid in the depth maps)",
+            "low_confidence": f"are below the confidence threshold{conf} (lower or disable it)",
+            "not_visible": f"are seen by fewer source views than{s_g} (lower S_g or use more source views)",
+            "reproj_error": f"fail the reprojection-error threshold{g} (raise g)",
+            "depth_error": f"fail the relative depth-error threshold{rel} (raise it)",
+            "reproj_and_depth_error": f"fail both the reprojection threshold{g} and the depth threshold{rel} "
                                       f"(the depth maps disagree across views)",
         }[reason]
-        n = getattr(self, reason)
-        line = f"{head}; most rejected pixels ({n}) fail {hint}"
+        line = f"{head}; most rejected pixels ({getattr(self, reason)}) {hint}"
         if self.views_with_too_few_sources:
             line += f"; {self.views_with_too_few_sources} view(s) have fewer source views than{s_g}"
         return line

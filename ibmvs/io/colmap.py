@@ -416,7 +416,8 @@ def write_cameras_txt(cameras: dict[int, Camera], path: str | os.PathLike) -> No
     ]
     for camera in cameras.values():
         params = _camera_params(camera)
-        lines.append(f"{int(camera.id)} {camera.model} {int(camera.width)} {int(camera.height)} {_fmt(params)}".rstrip())
+        head = f"{int(camera.id)} {camera.model} {int(camera.width)} {int(camera.height)}"
+        lines.append(f"{head} {_fmt(params)}".rstrip())
     _write_text(Path(path), lines)
 
 
@@ -463,7 +464,8 @@ def read_images_txt(path: str | os.PathLike) -> dict[int, Image]:
 
     The line after an image's header line is always its 2D-point line, even when blank; blank
     lines and ``#`` comments elsewhere are skipped. A file that ends right after a header line
-    gives that image no 2D points.
+    gives that image no 2D points. NAME is the rest of the header line (it may contain spaces,
+    which COLMAP itself does not read back).
 
     Returns:
         ``{image_id: Image}`` in file order.
@@ -543,7 +545,8 @@ def write_images_txt(images: dict[int, Image], path: str | os.PathLike) -> None:
     for image in images.values():
         _check_name(image)
         xys, ids = _observations(image)
-        pose = np.concatenate([np.asarray(image.qvec, np.float64).reshape(4), np.asarray(image.tvec, np.float64).reshape(3)])
+        qvec = np.asarray(image.qvec, np.float64).reshape(4)
+        pose = np.concatenate([qvec, np.asarray(image.tvec, np.float64).reshape(3)])
         lines.append(f"{int(image.id)} {_fmt(pose)} {int(image.camera_id)} {image.name}")
         lines.append(" ".join(f"{x!r} {y!r} {p}" for (x, y), p in zip(xys.tolist(), ids.tolist())))
     _write_text(Path(path), lines)
@@ -828,7 +831,9 @@ def validate_model(model: SparseModel, quaternion_tol: float = 1e-3) -> list[str
             if im is None:
                 bad_tracks.append(f"point {pt.id}: track names missing image {image_id}")
             elif not 0 <= idx < len(im.point3D_ids):
-                bad_tracks.append(f"point {pt.id}: track names 2D point {idx} of image {image_id}, which has {len(im.point3D_ids)}")
+                bad_tracks.append(
+                    f"point {pt.id}: track names 2D point {idx} of image {image_id}, which has {len(im.point3D_ids)}"
+                )
             elif int(im.point3D_ids[idx]) != pt.id:
                 bad_tracks.append(
                     f"point {pt.id}: 2D point {idx} of image {image_id} refers to point {int(im.point3D_ids[idx])}"

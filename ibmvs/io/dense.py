@@ -47,7 +47,8 @@ def read_dense_map(path: str | os.PathLike) -> np.ndarray:
     if len(data) - start != 4 * count:
         raise FormatError(
             path,
-            f"COLMAP dense map holds {len(data) - start} data bytes, expected {4 * count} for {width}&{height}&{channels}&",
+            f"COLMAP dense map holds {len(data) - start} data bytes, "
+            f"expected {4 * count} for {width}&{height}&{channels}&",
         )
     planes = np.frombuffer(data, "<f4", count, start).astype(np.float32).reshape(channels, height, width)
     if channels == 1:

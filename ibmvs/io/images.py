@@ -25,7 +25,7 @@ def _open(path: Path) -> PILImage.Image:
         return PILImage.open(path)
     except PILImage.DecompressionBombError as e:
         raise InputError(f"{path}: image too large to load safely ({e})") from None
-    except (OSError, ValueError, SyntaxError) as e:  # UnidentifiedImageError is an OSError
+    except Exception as e:  # Pillow raises assorted errors (OSError, SyntaxError, TypeError...) on bad files
         detail = " ".join(str(e).split())[:120]
         raise InputError(f"{path}: cannot read the image ({detail})") from None
 
@@ -65,9 +65,7 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
                 rgb = img.convert("RGB") if mode not in ("RGB",) else img
                 out = np.asarray(rgb, dtype=np.float32) / 255.0
                 return np.clip(out, 0.0, 1.0)
-    except InputError:
-        raise
-    except (OSError, ValueError, SyntaxError, EOFError) as e:
+    except Exception as e:  # Pillow's decoders raise assorted errors on corrupted data
         detail = " ".join(str(e).split())[:120]
         raise InputError(f"{path}: cannot decode the image ({detail})") from None
     grey = np.clip(grey, 0.0, 1.0)
@@ -81,8 +79,7 @@ def image_size(path: str | os.PathLike) -> tuple[int, int]:
         InputError: missing or unreadable file.
     """
     path = Path(path)
-    img = _open(path)
-    with img:
+    with _open(path) as img:
         return int(img.size[0]), int(img.size[1])
 
 

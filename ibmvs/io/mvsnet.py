@@ -121,7 +121,9 @@ def write_cam_txt(
         extrinsic = np.vstack([extrinsic, [0.0, 0.0, 0.0, 1.0]])
     intrinsic = np.asarray(intrinsic, np.float64)
     if extrinsic.shape != (4, 4) or intrinsic.shape != (3, 3):
-        raise ValueError(f"write_cam_txt expects extrinsic [4, 4] and intrinsic [3, 3], got {extrinsic.shape}, {intrinsic.shape}")
+        raise ValueError(
+            f"write_cam_txt expects extrinsic [4, 4] and intrinsic [3, 3], got {extrinsic.shape}, {intrinsic.shape}"
+        )
     if num_depth < 2:
         raise ValueError(f"num_depth must be >= 2, got {num_depth}")
     interval = (float(depth_max) - float(depth_min)) / (num_depth - 1)

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 from ibmvs.errors import InputError
+from ibmvs.model.config import ModelConfig
 
 #: Paper defaults per stage: learning rate and number of source views.
 STAGE_DEFAULTS: dict[int, dict] = {
@@ -133,6 +134,10 @@ class TrainConfig:
     init: str | None = None
     """Checkpoint whose weights initialise the network (e.g. stage 1's ``final.pt`` for stage 2)."""
 
+    model: dict = field(default_factory=dict)
+    """:class:`ibmvs.model.ModelConfig` fields of a freshly initialised network (e.g.
+    ``{"features": [16, 8, 4]}``); ignored with ``init`` (the checkpoint's own config is used)."""
+
     num_workers: int = 0
     """Data-loading worker processes for real datasets (synthetic data is rendered in-process)."""
 
@@ -204,6 +209,10 @@ class TrainConfig:
             bad("grad_clip", f"must be >= 0, got {self.grad_clip}")
         if not (math.isfinite(self.max_minutes) and self.max_minutes >= 0):
             bad("max_minutes", f"must be >= 0, got {self.max_minutes}")
+        try:
+            ModelConfig.from_dict(dict(self.model))
+        except (TypeError, ValueError) as e:
+            bad("model", f"is not a valid network config ({e})")
         if not (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda")):
             bad("device", f"must be auto, cpu or cuda[:N], got {self.device!r}")
         return self
@@ -231,4 +240,5 @@ class TrainConfig:
     def stream_differences(self, other: "TrainConfig") -> list[str]:
         """Names of :data:`STREAM_FIELDS` in which ``self`` and ``other`` differ."""
         a, b = self.to_dict(), other.to_dict()
-        return [k for k in STREAM_FIELDS if a[k] != b[k]]
+        keys = STREAM_FIELDS + (("max_steps",) if "cosine" in (self.lr_schedule, other.lr_schedule) else ())
+        return [k for k in keys if a[k] != b[k]]

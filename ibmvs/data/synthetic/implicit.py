@@ -1,9 +1,11 @@
-"""Ray intersections with the implicit primitives (height fields, blobs) by bracketing and bisection.
+"""Ray intersections with the implicit primitives (height fields, blobs): bracket, then refine.
 
 Along each ray the signed function ``g(s)`` of the surface is sampled at ``steps + 1`` points inside
-the primitive's bounding volume; the first sign change is refined by bisection and a final secant
-step. With the smooth, low-frequency surfaces that the layouts draw, the depth error is far below
-``1e-5`` relative (float32 rounding dominates). Same interface as :mod:`.intersect`.
+the primitive's bounding volume; the first sign change is refined by the Illinois variant of
+regula falsi (bracketing, superlinear). With the smooth, low-frequency surfaces that the layouts
+draw, the root is exact to float rounding (residual < 1e-9 relative in float64). A ray grazing a
+silhouette can cross the surface between two samples and miss it. Same interface as
+:mod:`.intersect`.
 """
 from __future__ import annotations
 
@@ -12,40 +14,39 @@ import torch
 from .intersect import _safe, spherical_uv
 from .primitives import Blobs, HeightFields
 
-HEIGHTFIELD_STEPS = 32
-BLOB_STEPS = 32
-BISECTIONS = 18
+HEIGHTFIELD_STEPS = 40
+BLOB_STEPS = 48
+REFINEMENTS = 8
 
 
-def first_root(g_fn, s0: torch.Tensor, s1: torch.Tensor, steps: int, iters: int = BISECTIONS) -> torch.Tensor:
+def first_root(g_grid, g_point, s0: torch.Tensor, s1: torch.Tensor, steps: int, iters: int = REFINEMENTS) -> torch.Tensor:
     """First root of ``g`` on each ray's interval ``[s0, s1]``.
 
     Args:
-        g_fn: maps ray parameters ``[n, m]`` to ``g`` values ``[n, m]``.
+        g_grid: maps ray parameters ``[n, m]`` to ``g`` values ``[n, m]`` (the bracketing samples).
+        g_point: maps ``[n]`` parameters to ``[n]`` values (the refinement).
         s0, s1: ``[n]`` interval per ray.
     Returns:
         ``[n]`` root (inf where ``g`` does not change sign on the samples).
     """
     frac = torch.linspace(0.0, 1.0, steps + 1, device=s0.device, dtype=s0.dtype)
     s = s0[:, None] + (s1 - s0)[:, None] * frac  # [n, steps + 1]
-    gv = g_fn(s)
+    gv = g_grid(s)
     change = (gv[:, :-1] * gv[:, 1:]) <= 0
     has = change.any(dim=1)
     k = change.to(torch.uint8).argmax(dim=1, keepdim=True)  # first sign change
-    lo, hi = s.gather(1, k)[:, 0], s.gather(1, k + 1)[:, 0]
-    g_lo, g_hi = gv.gather(1, k)[:, 0], gv.gather(1, k + 1)[:, 0]
+    a, b = s.gather(1, k)[:, 0], s.gather(1, k + 1)[:, 0]
+    ga, gb = gv.gather(1, k)[:, 0], gv.gather(1, k + 1)[:, 0]
     for _ in range(iters):
-        mid = 0.5 * (lo + hi)
-        g_mid = g_fn(mid[:, None])[:, 0]
-        keep_hi = g_mid * g_lo > 0  # root in [mid, hi]
-        lo = torch.where(keep_hi, mid, lo)
-        g_lo = torch.where(keep_hi, g_mid, g_lo)
-        hi = torch.where(keep_hi, hi, mid)
-        g_hi = torch.where(keep_hi, g_hi, g_mid)
-    denom = g_hi - g_lo
-    w = torch.where(denom.abs() > 0, -g_lo / torch.where(denom == 0, torch.ones_like(denom), denom), torch.full_like(lo, 0.5))
-    t = lo + w.clamp(0.0, 1.0) * (hi - lo)
-    return torch.where(has, t, torch.full_like(t, float("inf")))
+        # Illinois: c = regula-falsi point; the end point kept twice has its value halved
+        den = gb - ga
+        ok = den != 0
+        c = torch.where(ok, (a * gb - b * ga) / torch.where(ok, den, torch.ones_like(den)), 0.5 * (a + b))
+        gc = g_point(c)
+        flip = gc * gb < 0  # root between c and b: b becomes the other end
+        a, ga = torch.where(flip, b, a), torch.where(flip, gb, 0.5 * ga)
+        b, gb = c, gc
+    return torch.where(has, b, torch.full_like(b, float("inf")))
 
 
 def _slab(ol, dl, half, t_min):
@@ -71,14 +72,6 @@ def _nearest_each(n_rays, count, device, dtype, hit_fn):
 
 
 # ---------------------------------------------------------------- height fields
-def heightfield_height(hf: HeightFields, k, x, y):
-    """``f(x, y)`` of sheet ``k`` for local coordinates of any (equal) shape."""
-    f = torch.zeros_like(x)
-    for j in range(hf.amp.shape[1]):
-        f = f + hf.amp[k, j] * torch.sin(hf.wave[k, j, 0] * x + hf.wave[k, j, 1] * y + hf.phase[k, j])
-    return f
-
-
 def heightfields_nearest(hf: HeightFields, o, d, t_min: float):
     def hit(k):
         ol = (o - hf.center[k]) @ hf.frame[k]
@@ -91,14 +84,23 @@ def heightfields_nearest(hf: HeightFields, o, d, t_min: float):
         if sel.numel() == 0:
             return t
         o_s, d_s = ol[sel], dl[sel]
+        # along the ray the j-th term's argument is a_j + s b_j: precompute a, b [n, K]
+        wave = hf.wave[k]  # [K, 2]
+        a = o_s[:, :2] @ wave.T + hf.phase[k]
+        b = d_s[:, :2] @ wave.T
+        amp = hf.amp[k]
+        oz, dz = o_s[:, 2], d_s[:, 2]
 
-        def g(s):
-            px = o_s[:, 0:1] + s * d_s[:, 0:1]
-            py = o_s[:, 1:2] + s * d_s[:, 1:2]
-            pz = o_s[:, 2:3] + s * d_s[:, 2:3]
-            return pz - heightfield_height(hf, k, px, py)
+        def g_grid(s):  # [n, m]; a loop over the K terms keeps the memory at [n, m]
+            f = torch.zeros_like(s)
+            for j in range(amp.shape[0]):
+                f = f + amp[j] * torch.sin(a[:, j : j + 1] + s * b[:, j : j + 1])
+            return oz[:, None] + s * dz[:, None] - f
 
-        return t.index_copy(0, sel, first_root(g, s0[sel], s1[sel], HEIGHTFIELD_STEPS))
+        def g_point(s):  # [n]
+            return oz + s * dz - torch.sin(a + s[:, None] * b) @ amp
+
+        return t.index_copy(0, sel, first_root(g_grid, g_point, s0[sel], s1[sel], HEIGHTFIELD_STEPS))
 
     return _nearest_each(o.shape[0], len(hf), o.device, o.dtype, hit)
 
@@ -111,13 +113,9 @@ def heightfields_surface(hf: HeightFields, x, idx):
         if sel.numel() == 0:
             continue
         xl = (x[sel] - hf.center[k]) @ hf.frame[k]
-        fx = torch.zeros_like(xl[:, 0])
-        fy = torch.zeros_like(xl[:, 0])
-        for j in range(hf.amp.shape[1]):
-            c = hf.amp[k, j] * torch.cos(hf.wave[k, j, 0] * xl[:, 0] + hf.wave[k, j, 1] * xl[:, 1] + hf.phase[k, j])
-            fx = fx + c * hf.wave[k, j, 0]
-            fy = fy + c * hf.wave[k, j, 1]
-        nl = torch.stack([-fx, -fy, torch.ones_like(fx)], dim=1)
+        c = torch.cos(xl[:, :2] @ hf.wave[k].T + hf.phase[k]) * hf.amp[k]  # [n, K]
+        grad = c @ hf.wave[k]  # (f_x, f_y)
+        nl = torch.cat([-grad, torch.ones_like(grad[:, :1])], dim=1)
         nl = nl / nl.norm(dim=1, keepdim=True)
         normal[sel] = nl @ hf.frame[k].T
         uv[sel] = xl[:, :2]
@@ -125,14 +123,6 @@ def heightfields_surface(hf: HeightFields, x, idx):
 
 
 # ---------------------------------------------------------------- blobs
-def _blob_radius(b: Blobs, k, n):
-    """Surface radius in unit directions ``n [..., 3]``."""
-    r = torch.ones_like(n[..., 0])
-    for j in range(b.amp.shape[1]):
-        r = r + b.amp[k, j] * torch.sin((n * b.wave[k, j]).sum(-1) + b.phase[k, j])
-    return b.radius[k] * r
-
-
 def blobs_nearest(b: Blobs, o, d, t_min: float):
     def hit(k):
         oc = o - b.center[k]
@@ -148,13 +138,28 @@ def blobs_nearest(b: Blobs, o, d, t_min: float):
         if sel.numel() == 0:
             return t
         o_s, d_s = oc[sel], d[sel]
+        # |p(s)|^2 = oo + 2 s od + s^2 dd and w_j . p(s) = ow_j + s dw_j: scalars per ray
+        oo = (o_s * o_s).sum(1)
+        od = (o_s * d_s).sum(1)
+        dd = (d_s * d_s).sum(1)
+        ow = o_s @ b.wave[k].T  # [n, K]
+        dw = d_s @ b.wave[k].T
+        amp, phase, r0 = b.amp[k], b.phase[k], b.radius[k]
 
-        def g(s):
-            p = o_s[:, None, :] + s[..., None] * d_s[:, None, :]  # [n, m, 3]
-            rho = p.norm(dim=-1).clamp_min(1e-30)
-            return rho - _blob_radius(b, k, p / rho[..., None])
+        def g_grid(s):  # [n, m]
+            rho = (oo[:, None] + s * (2 * od[:, None] + s * dd[:, None])).clamp_min(1e-30).sqrt()
+            inv = 1.0 / rho
+            r = torch.ones_like(s)
+            for j in range(amp.shape[0]):
+                r = r + amp[j] * torch.sin((ow[:, j : j + 1] + s * dw[:, j : j + 1]) * inv + phase[j])
+            return rho - r0 * r
 
-        return t.index_copy(0, sel, first_root(g, s0[sel], s1[sel], BLOB_STEPS))
+        def g_point(s):  # [n]
+            rho = (oo + s * (2 * od + s * dd)).clamp_min(1e-30).sqrt()
+            r = 1.0 + torch.sin((ow + s[:, None] * dw) / rho[:, None] + phase) @ amp
+            return rho - r0 * r
+
+        return t.index_copy(0, sel, first_root(g_grid, g_point, s0[sel], s1[sel], BLOB_STEPS))
 
     return _nearest_each(o.shape[0], len(b), o.device, o.dtype, hit)
 
@@ -170,11 +175,10 @@ def blobs_surface(b: Blobs, x, idx):
         rho = p.norm(dim=1, keepdim=True).clamp_min(1e-30)
         n = p / rho
         # grad g = n - (r0 / rho) sum_j amp_j cos(w_j . n + phi_j) (w_j - (w_j . n) n)
-        acc = torch.zeros_like(p)
-        for j in range(b.amp.shape[1]):
-            w = b.wave[k, j]
-            wn = (n * w).sum(1, keepdim=True)
-            acc = acc + b.amp[k, j] * torch.cos(wn + b.phase[k, j]) * (w - wn * n)
+        w = b.wave[k]  # [K, 3]
+        wn = n @ w.T  # [n, K]
+        c = torch.cos(wn + b.phase[k]) * b.amp[k]
+        acc = c @ w - (c * wn).sum(1, keepdim=True) * n
         grad = n - b.radius[k] / rho * acc
         normal[sel] = grad / grad.norm(dim=1, keepdim=True)
         uv[sel] = spherical_uv(n, b.radius[k].expand(n.shape[0]))

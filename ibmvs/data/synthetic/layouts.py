@@ -13,7 +13,7 @@ import torch
 from . import sampling as rs
 from .primitives import Blobs, Boxes, Cylinders, HeightFields, Rects, Spheres
 from .scene import Scene
-from .textures import IMAGE, MaterialTable, num_textures
+from .textures import MaterialTable, num_textures
 
 HEIGHTFIELD_TERMS = 4
 BLOB_TERMS = 5
@@ -174,11 +174,13 @@ def object_layout(g: torch.Generator):
         amp = rs.uniform_f(g, 0.03, 0.08) * rho
         sb.heightfield(_vec(0, 0, z_base - amp), rs.rotation_z(rs.uniform_f(g, 0, math.pi)), _vec(base_r, base_r),
                        amp, sb.material(rho * 0.1))
-    for _ in range(rs.randint(g, 2, 6)):
-        size = rho * rs.uniform_f(g, 0.12, 0.35)
-        r_xy = 0.6 * rho * math.sqrt(rs.uniform_f(g, 0, 1))
+    # one main object in the middle, then smaller ones around it, resting on (or sunk into) the
+    # base or stacked up to the top of the cluster
+    for i in range(rs.randint(g, 3, 7)):
+        size = rho * (rs.uniform_f(g, 0.45, 0.7) if i == 0 else rs.uniform_f(g, 0.15, 0.4))
+        r_xy = (0.15 if i == 0 else 0.65) * rho * math.sqrt(rs.uniform_f(g, 0, 1))
         a = rs.uniform_f(g, 0, 2 * math.pi)
-        z = rs.uniform_f(g, z_base + 0.5 * size, 0.6 * rho)
+        z = z_base + size * rs.uniform_f(g, 0.3, 1.0) if rs.bernoulli(g, 0.7) else rs.uniform_f(g, z_base + size, 0.7 * rho)
         center = _vec(r_xy * math.cos(a), r_xy * math.sin(a), z)
         _add_solid(sb, g, rs.choice(g, (0.25, 0.3, 0.2, 0.25)), center, size, size * rs.uniform_f(g, 0.1, 0.4))
     background = torch.zeros(3, dtype=_F64) if rs.bernoulli(g, 0.5) else rs.random_color(g, sat=(0.0, 0.3), val=(0.1, 0.6))

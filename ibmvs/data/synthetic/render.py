@@ -39,8 +39,8 @@ def sample_photometric(g: torch.Generator, num_views: int, vary: bool = True) ->
         gain=base * torch.exp(rs.uniform(g, -0.25, 0.25, (V,))),
         white_balance=torch.exp(rs.uniform(g, -0.05, 0.05, (V, 3))),
         blur_sigma=rs.uniform(g, 0.0, 0.7, (V,)),
-        read_noise=rs.uniform(g, 0.002, 0.012, (V,)),
-        shot_noise=rs.uniform(g, 0.0, 0.02, (V,)),
+        read_noise=rs.uniform(g, 0.002, 0.01, (V,)),
+        shot_noise=rs.uniform(g, 0.0, 0.015, (V,)),
     )
 
 
@@ -64,19 +64,27 @@ def camera_rays(K: torch.Tensor, R: torch.Tensor, t: torch.Tensor, height: int, 
     return o, d_world
 
 
-def shade(scene: Scene, o: torch.Tensor, d: torch.Tensor, shadows: bool, chunk: int = CHUNK_RAYS):
-    """Cast rays and return linear radiance ``[N, 3]``, depth ``[N]`` (0: none) and normals ``[N, 3]``."""
+def shade(scene: Scene, o: torch.Tensor, d: torch.Tensor, pixel_angle: torch.Tensor, shadows: bool, chunk: int = CHUNK_RAYS):
+    """Cast rays and return linear radiance ``[N, 3]``, depth ``[N]`` (0: none) and normals ``[N, 3]``.
+
+    ``pixel_angle [N]`` is the angular size of a pixel (``1 / f`` in radians, divided by the
+    supersampling factor); with the distance it gives the pixel's footprint on the surface, which
+    band-limits the textures.
+    """
     outs = []
     eps = 1e-4 * scene.scale
     for i in range(0, o.shape[0], chunk):
-        oc, dc = o[i : i + chunk], d[i : i + chunk]
+        oc, dc, pa = o[i : i + chunk], d[i : i + chunk], pixel_angle[i : i + chunk]
         hit = cast(scene, oc, dc, t_min=eps)
         valid = hit.valid
         rad = scene.background.expand(oc.shape[0], 3).clone()
         sel = torch.nonzero(valid)[:, 0]
         if sel.numel():
-            a = albedo(scene.materials, hit.material[sel], hit.point[sel], hit.uv[sel])
             n = hit.normal[sel]
+            dist = hit.t[sel] * dc[sel].norm(dim=1)
+            cos = (n * dc[sel]).sum(1).abs() / dc[sel].norm(dim=1)
+            footprint = dist * pa[sel] / cos.clamp_min(0.1).sqrt()  # between the two axes' sizes
+            a = albedo(scene.materials, hit.material[sel], hit.point[sel], hit.uv[sel], footprint)
             lam = (n @ scene.light_dir).clamp_min(0.0)
             if shadows:
                 lit = torch.nonzero(lam > 0)[:, 0]
@@ -139,14 +147,15 @@ def render_views(scene: Scene, K, R, t, height: int, width: int, ph: Photometric
         sl = slice(v0, v0 + per_call)
         n = K[sl].shape[0]
         o, d = camera_rays(K[sl], R[sl], t[sl], height, width)
-        rad, depth, normal = shade(scene, o.reshape(-1, 3), d.reshape(-1, 3), shadows)
+        pa = (1.0 / (K[sl, 0, 0] * supersample))[:, None].expand(n, height * width).reshape(-1)
+        rad, depth, normal = shade(scene, o.reshape(-1, 3), d.reshape(-1, 3), pa, shadows)
         if supersample > 1:
             acc = torch.zeros_like(rad)
             for iy in range(supersample):
                 for ix in range(supersample):
                     off = ((ix + 0.5) / supersample, (iy + 0.5) / supersample)
                     o2, d2 = camera_rays(K[sl], R[sl], t[sl], height, width, offset=off)
-                    acc = acc + shade(scene, o2.reshape(-1, 3), d2.reshape(-1, 3), shadows)[0]
+                    acc = acc + shade(scene, o2.reshape(-1, 3), d2.reshape(-1, 3), pa, shadows)[0]
             rad = acc / supersample**2
         rad_all.append(rad.reshape(n, height, width, 3).permute(0, 3, 1, 2))
         depth_all.append(depth.reshape(n, height, width))
@@ -156,3 +165,20 @@ def render_views(scene: Scene, K, R, t, height: int, width: int, ph: Photometric
     radiance = torch.cat(rad_all)
     images = camera_response(radiance, ph, g_dev)
     return images, torch.cat(depth_all), torch.cat(normal_all)
+
+
+def depth_at_pixels(scene: Scene, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """Exact z-depth of the first surface along the rays through arbitrary pixel positions.
+
+    Args:
+        scene: the scene geometry (same device/dtype as the cameras).
+        K, R: ``[3, 3]``; t: ``[3]`` one camera.
+        uv: ``[N, 2]`` pixel positions (corner-origin convention).
+    Returns:
+        ``[N]`` depth, 0 where the ray hits nothing.
+    """
+    uv1 = torch.cat([uv, torch.ones_like(uv[:, :1])], dim=1)
+    d = (uv1 @ torch.linalg.inv(K).T) @ R  # world directions with camera-frame z = 1
+    o = camera_center(R, t).expand_as(d)
+    tt, _, _ = nearest_t(scene, o, d, t_min=1e-4 * scene.scale)
+    return torch.where(torch.isfinite(tt), tt, torch.zeros_like(tt))

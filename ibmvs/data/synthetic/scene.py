@@ -1,7 +1,7 @@
 """A synthetic scene (primitive sets, materials, light) and ray casting against all of it."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 
@@ -37,15 +37,33 @@ class Scene:
     scale: float  # characteristic length of the scene (world units)
 
     def to(self, device, dtype=torch.float32) -> "Scene":
-        kw = {name: getattr(self, name).to(device, dtype) for name in _KINDS}
+        """The scene on ``device`` with floating-point tensors in ``dtype``, moved in a few copies."""
+        groups = [getattr(self, name) for name in _KINDS] + [self.materials]
+        leaves = [getattr(grp, f.name) for grp in groups for f in fields(grp)] + [self.light_dir, self.background]
+        moved = _move_all(leaves, device, dtype)
+        out, k = [], 0
+        for grp in groups:
+            n = len(fields(grp))
+            out.append(type(grp)(**{f.name: v for f, v in zip(fields(grp), moved[k : k + n])}))
+            k += n
         return Scene(
-            **kw,
-            materials=self.materials.to(device, dtype),
-            light_dir=self.light_dir.to(device=device, dtype=dtype),
-            ambient=self.ambient,
-            background=self.background.to(device=device, dtype=dtype),
-            scale=self.scale,
+            *out[:-1], materials=out[-1], light_dir=moved[k], ambient=self.ambient, background=moved[k + 1], scale=self.scale,
         )
+
+
+def _move_all(tensors: list[torch.Tensor], device, dtype) -> list[torch.Tensor]:
+    """Move many small tensors with one host-to-device copy per kind (float, integer, bool)."""
+    out: list[torch.Tensor | None] = [None] * len(tensors)
+    for kind in ("float", "long", "bool"):
+        idx = [i for i, x in enumerate(tensors) if (x.is_floating_point() if kind == "float" else x.dtype == getattr(torch, kind))]
+        if not idx:
+            continue
+        target = dtype if kind == "float" else getattr(torch, kind)
+        flat = torch.cat([tensors[i].reshape(-1).to(target) for i in idx]).to(device)
+        for i, part in zip(idx, flat.split([tensors[i].numel() for i in idx])):
+            out[i] = part.view(tensors[i].shape)
+    assert all(x is not None for x in out), "unsupported tensor dtype in a scene"
+    return out
 
 
 @dataclass

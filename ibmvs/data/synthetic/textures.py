@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 
 from . import sampling as rs
-from .noise import fbm
+from .noise import band_limit, fbm
 
 CONSTANT, NOISE, PATTERN, IMAGE = 0, 1, 2, 3
 
@@ -26,7 +26,7 @@ SKIMAGE_TEXTURES = (
 )
 TEXTURE_SIZE = 256
 DEAD_LEAVES_COUNT = 4
-_ATLAS_CACHE: dict[str, tuple[torch.Tensor, int]] = {}
+_ATLAS_CACHE: dict[str, tuple[list[torch.Tensor], int]] = {}
 
 
 @dataclass
@@ -86,7 +86,7 @@ class MaterialTable:
             freq = 1.0 / (feature * rs.log_uniform_f(g, 4.0, 20.0))
         else:
             freq = 1.0 / (feature * rs.log_uniform_f(g, 0.5, 3.0))
-        detail = rs.uniform_f(g, 0.0, 0.03) if kind == CONSTANT else rs.uniform_f(g, 0.0, 0.3)
+        detail = rs.uniform_f(g, 0.0, 0.03) if kind == CONSTANT else (rs.uniform_f(g, 0.0, 0.3) if rs.bernoulli(g, 0.5) else 0.0)
         self.rows.append(
             dict(
                 kind=kind, variant=variant, color0=c0, color1=c1, freq=freq,
@@ -168,11 +168,11 @@ def dead_leaves(g: torch.Generator, size: int = TEXTURE_SIZE, discs: int = 500, 
     return torch.from_numpy(img)
 
 
-def texture_atlas(device) -> tuple[torch.Tensor, int]:
-    """All texture images stacked vertically, cached per device.
+def texture_atlas(device) -> tuple[list[torch.Tensor], int]:
+    """All texture images stacked vertically, as a mip pyramid, cached per device.
 
     Returns:
-        ``(atlas [1, 3, T * S, S] float32, T)``
+        ``(levels, T)``: ``levels[l]`` is ``[1, 3, T * S / 2^l, S / 2^l]`` float32 (level 0 full size).
     """
     key = str(torch.device(device))
     if key not in _ATLAS_CACHE:
@@ -180,7 +180,10 @@ def texture_atlas(device) -> tuple[torch.Tensor, int]:
         images = [torch.from_numpy(a) for a in _skimage_textures()]
         images += [dead_leaves(g, colored=(k % 2 == 0)) for k in range(DEAD_LEAVES_COUNT)]
         atlas = torch.cat(images, dim=0).permute(2, 0, 1)[None].contiguous()
-        _ATLAS_CACHE[key] = (atlas.to(device), len(images))
+        levels = [atlas]
+        while levels[-1].shape[-1] > 1:  # tiles stay aligned: S is a power of two
+            levels.append(F.avg_pool2d(levels[-1], 2))
+        _ATLAS_CACHE[key] = ([lv.to(device) for lv in levels], len(images))
     return _ATLAS_CACHE[key]
 
 
@@ -189,8 +192,8 @@ def num_textures() -> int:
     return texture_atlas("cpu")[1]
 
 
-def _sample_atlas(atlas: torch.Tensor, count: int, index: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-    """Bilinear lookup with mirrored tiling: ``uv [n, 2]`` in tile units -> ``[n, 3]``."""
+def _sample_level(atlas: torch.Tensor, count: int, index: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """Bilinear lookup in one atlas level with mirrored tiling: ``uv [n, 2]`` in tiles -> ``[n, 3]``."""
     S = atlas.shape[-1]
     m = 1.0 - ((uv % 2.0) - 1.0).abs()  # mirrored repeat, continuous across tiles
     x = m[:, 0] * (S - 1) + 0.5
@@ -200,8 +203,31 @@ def _sample_atlas(atlas: torch.Tensor, count: int, index: torch.Tensor, uv: torc
     return out[0, :, 0].T
 
 
+def sample_texture(index: torch.Tensor, uv: torch.Tensor, texels_per_pixel: torch.Tensor) -> torch.Tensor:
+    """Trilinear (mip-mapped) texture lookup.
+
+    Args:
+        index: ``[n]`` texture index; uv: ``[n, 2]`` in tile units; texels_per_pixel: ``[n]``
+            footprint of a pixel in level-0 texels (selects the mip level).
+    Returns:
+        ``[n, 3]``
+    """
+    levels, count = texture_atlas(uv.device)
+    lod = torch.log2(texels_per_pixel.clamp_min(1e-6)).clamp(0.0, len(levels) - 1.0)
+    lo = lod.floor()
+    frac = lod - lo
+    out = torch.zeros(uv.shape[0], 3, device=uv.device, dtype=uv.dtype)
+    first, last = int(lo.min()), min(int(lo.max()) + 1, len(levels) - 1)
+    for level in range(first, last + 1):
+        w = torch.where(lo == level, 1.0 - frac, torch.where(lo + 1 == level, frac, torch.zeros_like(frac)))
+        sel = torch.nonzero(w > 0)[:, 0]
+        if sel.numel():
+            out[sel] += w[sel, None] * _sample_level(levels[level], count, index[sel], uv[sel])
+    return out
+
+
 # ---------------------------------------------------------------- albedo
-def albedo(mat: Materials, idx: torch.Tensor, x: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+def albedo(mat: Materials, idx: torch.Tensor, x: torch.Tensor, uv: torch.Tensor, footprint: torch.Tensor | None = None) -> torch.Tensor:
     """Albedo of surface points.
 
     Args:
@@ -209,6 +235,8 @@ def albedo(mat: Materials, idx: torch.Tensor, x: torch.Tensor, uv: torch.Tensor)
         idx: ``[n]`` material index per point.
         x: ``[n, 3]`` world points.
         uv: ``[n, 2]`` surface coordinates.
+        footprint: optional ``[n]`` size of the pixel on the surface (world units): pattern
+            frequencies a pixel cannot resolve fade to their mean (anti-aliasing, mip-mapping).
     Returns:
         ``[n, 3]`` in [0, 1].
     """
@@ -216,15 +244,17 @@ def albedo(mat: Materials, idx: torch.Tensor, x: torch.Tensor, uv: torch.Tensor)
     variant = mat.variant[idx]
     freq = mat.freq[idx].to(x.dtype)
     seed = mat.seed[idx]
+    fp = torch.zeros_like(freq) if footprint is None else footprint.to(x.dtype)
+    fpl = fp * freq  # footprint in pattern units (cycles)
     p = torch.zeros_like(x)  # pattern value per channel
     xs = x * freq[:, None] + mat.offset[idx].to(x.dtype)
 
     sel = torch.nonzero(kind == NOISE)[:, 0]
     if sel.numel():
-        n = fbm(xs[sel], seed[sel])
+        n = fbm(xs[sel], seed[sel], footprint=fpl[sel])
         var = variant[sel]
         plain = 0.5 + 1.6 * n
-        marble = 0.5 + 0.5 * torch.sin(2 * math.pi * xs[sel, 0] + 6.0 * n)
+        marble = 0.5 + 0.5 * band_limit(torch.ones_like(n), fpl[sel]) * torch.sin(2 * math.pi * xs[sel, 0] + 6.0 * n)
         spots = torch.sigmoid((n - 0.05) * 25.0)
         v = torch.where(var == 0, plain, torch.where(var == 1, marble, spots)).clamp(0, 1)
         p[sel] = v[:, None].expand(-1, 3)
@@ -241,16 +271,17 @@ def albedo(mat: Materials, idx: torch.Tensor, x: torch.Tensor, uv: torch.Tensor)
         fu, fv = u - torch.floor(u) - 0.5, v - torch.floor(v) - 0.5
         dots = (fu * fu + fv * fv < 0.09).to(x.dtype)
         val = torch.where(var == 0, stripes, torch.where(var == 1, checker, dots))
-        p[sel] = val[:, None].expand(-1, 3)
+        mean = torch.where(var == 0, 0.5, torch.where(var == 1, 0.5, 0.09 * math.pi)).to(x.dtype)
+        keep = band_limit(torch.ones_like(u), fpl[sel])
+        p[sel] = (mean + keep * (val - mean))[:, None].expand(-1, 3)
 
     sel = torch.nonzero(kind == IMAGE)[:, 0]
     if sel.numel():
-        atlas, count = texture_atlas(x.device)
         a = mat.angle[idx[sel]].to(x.dtype)
         u0, v0 = uv[sel, 0] * freq[sel], uv[sel, 1] * freq[sel]
         tuv = torch.stack([torch.cos(a) * u0 - torch.sin(a) * v0, torch.sin(a) * u0 + torch.cos(a) * v0], dim=1)
         tuv = tuv + mat.offset[idx[sel], :2].to(x.dtype)
-        p[sel] = _sample_atlas(atlas, count, variant[sel].clamp(0, count - 1), tuv)
+        p[sel] = sample_texture(variant[sel].clamp(0, num_textures() - 1), tuv, fpl[sel] * TEXTURE_SIZE)
 
     c0 = mat.color0[idx].to(x.dtype)
     c1 = mat.color1[idx].to(x.dtype)
@@ -258,6 +289,6 @@ def albedo(mat: Materials, idx: torch.Tensor, x: torch.Tensor, uv: torch.Tensor)
     detail = mat.detail[idx].to(x.dtype)
     sel = torch.nonzero(detail > 0)[:, 0]
     if sel.numel():
-        fine = fbm(xs[sel] * 4.0 + 31.0, seed[sel] + 7, octaves=3)
+        fine = fbm(xs[sel] * 4.0 + 31.0, seed[sel] + 7, octaves=2, footprint=fpl[sel] * 4.0)
         out[sel] = out[sel] * (1.0 + 2.0 * detail[sel, None] * fine[:, None])
     return out.clamp(0.0, 1.0)

@@ -1,0 +1,50 @@
+"""``ibmvs bench``: per-view time, peak memory, stage breakdown, fusion time and depth accuracy.
+
+Renders a synthetic scene at ``--resolution`` and runs the depth estimation on it; what is
+measured and how is documented in :mod:`ibmvs.bench`. Prints a table, or exactly one JSON object
+on stdout with ``--json`` (progress and notices go to stderr; NaN is written as ``null``).
+"""
+from __future__ import annotations
+
+import json
+
+import click
+
+from ibmvs.bench import BenchConfig, format_report, jsonable, parse_resolution, run_bench
+
+
+@click.command(name="bench")
+@click.option("--resolution", default="1984x1312", show_default=True, help="WIDTHxHEIGHT of the synthetic images.")
+@click.option("--sources", type=int, default=4, show_default=True, help="Source views S per reference view.")
+@click.option("--iters", type=int, default=9, show_default=True, help="Iterations T of the depth inference.")
+@click.option("--dtype", type=click.Choice(["float32", "bfloat16"]), default="float32", show_default=True,
+              help="Compute precision (bfloat16 = autocast).")
+@click.option("--backend", type=click.Choice(["auto", "torch", "ext"]), default="auto", show_default=True,
+              help="Op backend; the one that really ran is reported.")
+@click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda or cuda:N.")
+@click.option("--warmup", type=int, default=2, show_default=True, help="Untimed views first.")
+@click.option("--repeats", type=int, default=5, show_default=True, help="Timed views (median reported).")
+@click.option("--views", type=int, default=10, show_default=True, help="Views in the synthetic scene.")
+@click.option("--scene", "scene_kind", type=click.Choice(["room", "object"]), default="room", show_default=True,
+              help="Synthetic scene kind.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Scene seed.")
+@click.option("--weights", default=None, help="Checkpoint (default: the shipped weights).")
+@click.option("--cudnn-benchmark/--no-cudnn-benchmark", default=True, show_default=True,
+              help="torch.backends.cudnn.benchmark (autotuned convolutions).")
+@click.option("--channels-last/--no-channels-last", default=False, show_default=True,
+              help="Channels-last (NHWC) weights and inputs.")
+@click.option("--profile/--no-profile", default=True, show_default=True, help="Per-stage breakdown (one extra view).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of the table.")
+def command(resolution, sources, iters, dtype, backend, device, warmup, repeats, views, scene_kind, seed, weights,
+            cudnn_benchmark, channels_last, profile, as_json):
+    """Benchmark the depth estimation on a synthetic scene."""
+    cfg = BenchConfig(
+        resolution=parse_resolution(resolution), sources=sources, iters=iters, dtype=dtype, backend=backend,
+        device=device, warmup=warmup, repeats=repeats, views=views, seed=seed, weights=weights,
+        scene_kind=scene_kind, cudnn_benchmark=cudnn_benchmark, channels_last=channels_last, profile=profile,
+    ).validate()
+    report = run_bench(cfg, log=lambda msg: click.echo(msg, err=True))
+    if as_json:
+        click.echo(json.dumps(jsonable(report), allow_nan=False))
+    else:
+        click.echo(format_report(report))

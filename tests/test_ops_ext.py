@@ -1,0 +1,466 @@
+"""The compiled ops (csrc/, ibmvs.ops._ext) against the pure-PyTorch reference (ibmvs.ops._torch_impl).
+
+The extension is JIT-compiled on first use (cached under ~/.cache/ibmvs); every test here skips
+when it cannot be built. CUDA tests skip without a GPU or without CUDA kernels in the build.
+"""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from ibmvs import ops
+from ibmvs.geometry import epipolar_sample_points, intrinsic_matrix, quaternion_to_rotation, relative_pose
+from ibmvs.ops import _ext
+from ibmvs.ops import _torch_impl as ref
+
+
+@pytest.fixture(scope="module")
+def ext():
+    if not _ext.available(required=False):
+        pytest.skip("the compiled ibmvs extension cannot be built here")
+    return _ext
+
+
+def _cuda_ok() -> bool:
+    return torch.cuda.is_available() and _ext.available(required=False) and _ext.has_cuda()
+
+
+cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+
+
+# ----------------------------------------------------------------------------------- test cases
+def make_case(N=2, C=3, Hs=20, Ws=24, H=10, W=12, Cout=4, taps=25, dtype=torch.float64, seed=0, bias=True):
+    """Random features and weights, and camera pairs that exercise every branch of the sampling.
+
+    Pair 0: small rotation and a lateral baseline, so that many taps leave the source image.
+    Pair 1: the source sits 2 units in front of the reference (t_z = -2) while the hypothesised
+    depths span 1 ... 5, so that a part of the points lies behind the source camera.
+    Further pairs: random small poses.
+    """
+    g = torch.Generator().manual_seed(seed)
+    f64 = torch.float64
+    K_src = torch.stack([intrinsic_matrix(0.9 * Ws, 0.9 * Ws, Ws / 2 + 0.3, Hs / 2 - 0.2, f64)] * N)
+    K_ref = torch.stack([intrinsic_matrix(0.8 * W, 0.8 * W, W / 2, H / 2, f64)] * N)
+    q = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=f64) + 0.05 * torch.randn(N, 4, generator=g, dtype=f64)
+    R = quaternion_to_rotation(q)
+    t = 0.2 * torch.randn(N, 3, generator=g, dtype=f64)
+    t[0] = torch.tensor([0.8, 0.1, 0.05], dtype=f64)
+    if N > 1:
+        R[1] = torch.eye(3, dtype=f64)
+        t[1] = torch.tensor([0.1, 0.0, -2.0], dtype=f64)
+    inv_depth = 0.2 + 0.8 * torch.rand(N, 1, H, W, generator=g, dtype=f64)
+    src = torch.randn(N, C, Hs, Ws, generator=g, dtype=f64)
+    weight = torch.randn(Cout, C, taps, generator=g, dtype=f64) / math.sqrt(C * taps)
+    b = torch.randn(Cout, generator=g, dtype=f64) if bias else None
+    cast = lambda x: None if x is None else x.to(dtype)  # noqa: E731
+    return dict(src_feat=cast(src), inv_depth=cast(inv_depth), K_ref_inv=cast(torch.linalg.inv(K_ref)),
+                K_src=cast(K_src), R=cast(R), t=cast(t), weight=cast(weight), bias=cast(b))
+
+
+def sampling_coverage(case):
+    """(behind, outside, inside) counts of the taps of ``case`` (float64 geometry)."""
+    c = {k: (v.double() if v is not None else None) for k, v in case.items()}
+    Hs, Ws = c["src_feat"].shape[-2:]
+    pts, in_front = epipolar_sample_points(c["inv_depth"], c["K_ref_inv"], c["K_src"], c["R"], c["t"])
+    x, y = pts[..., 0], pts[..., 1]
+    inside = (x > 0) & (x < Ws) & (y > 0) & (y < Hs) & in_front[..., None]
+    outside = ~inside & in_front[..., None]
+    return int((~in_front).sum()), int(outside.sum()), int(inside.sum())
+
+
+def run_conv(fn, case, cotangent=None):
+    """Output and the gradients (src, weight, bias) for one shared cotangent."""
+    leaves = {k: case[k].detach().clone().requires_grad_(True) for k in ("src_feat", "weight")}
+    if case["bias"] is not None:
+        leaves["bias"] = case["bias"].detach().clone().requires_grad_(True)
+    args = dict(case, **leaves)
+    if "bias" not in leaves:
+        args["bias"] = None
+    out = fn(**args)
+    if cotangent is None:
+        cotangent = torch.randn(out.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    grads = torch.autograd.grad(out, list(leaves.values()), cotangent.to(out.dtype).to(out.device))
+    return out, dict(zip(leaves, grads)), cotangent
+
+
+def assert_close_scaled(actual, expected, tol, what):
+    """max |actual - expected| <= tol * max(1, max |expected|)."""
+    actual, expected = actual.double().cpu(), expected.double().cpu()
+    scale = max(1.0, expected.abs().max().item())
+    err = (actual - expected).abs().max().item()
+    assert err <= tol * scale, f"{what}: max error {err:.3g} > {tol:.1g} * {scale:.3g}"
+
+
+# ----------------------------------------------------------------------------------- CPU deform conv
+def test_cases_cover_behind_outside_and_inside():
+    behind, outside, inside = sampling_coverage(make_case())
+    assert behind > 0 and outside > 0 and inside > 0, (behind, outside, inside)
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-10), (torch.float32, 2e-4)])
+@pytest.mark.parametrize("bias", [True, False])
+def test_cpu_deform_conv_matches_reference(ext, dtype, tol, bias):
+    case = make_case(dtype=dtype, bias=bias)
+    out_ref, g_ref, cot = run_conv(ref.epipolar_deform_conv, case)
+    out_ext, g_ext, _ = run_conv(ext.epipolar_deform_conv, case, cot)
+    assert out_ext.dtype == dtype and out_ext.shape == out_ref.shape
+    assert_close_scaled(out_ext, out_ref, tol, "forward")
+    for name in g_ref:
+        assert g_ext[name].dtype == dtype
+        assert_close_scaled(g_ext[name], g_ref[name], tol, f"grad {name}")
+
+
+def test_cpu_deform_conv_odd_sizes_taps_and_noncontiguous(ext):
+    case = make_case(N=3, C=5, Hs=13, Ws=17, H=7, W=9, Cout=3, taps=9, seed=3)
+    # non-contiguous views of the same values
+    case["src_feat"] = case["src_feat"].permute(0, 1, 3, 2).contiguous().permute(0, 1, 3, 2)
+    case["weight"] = case["weight"].transpose(0, 2).contiguous().transpose(0, 2)
+    case["inv_depth"] = case["inv_depth"].expand(3, 1, 7, 9)[:, :, :, :]
+    assert not case["src_feat"].is_contiguous() and not case["weight"].is_contiguous()
+    out_ref, g_ref, cot = run_conv(ref.epipolar_deform_conv, case)
+    out_ext, g_ext, _ = run_conv(ext.epipolar_deform_conv, case, cot)
+    assert_close_scaled(out_ext, out_ref, 1e-10, "forward")
+    for name in g_ref:
+        assert_close_scaled(g_ext[name], g_ref[name], 1e-10, f"grad {name}")
+
+
+def test_cpu_deform_conv_gradcheck(ext):
+    case = make_case(N=1, C=2, Hs=6, Ws=5, H=4, W=4, Cout=2, seed=5)
+    src = case["src_feat"].clone().requires_grad_(True)
+    w = case["weight"].clone().requires_grad_(True)
+    b = case["bias"].clone().requires_grad_(True)
+    geo = [case[k] for k in ("inv_depth", "K_ref_inv", "K_src", "R", "t")]
+    assert torch.autograd.gradcheck(lambda s, ww, bb: ext.epipolar_deform_conv(s, *geo, ww, bb), (src, w, b))
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float16, 4e-3), (torch.bfloat16, 3e-2)])
+def test_cpu_deform_conv_low_precision(ext, dtype, tol):
+    # computed in float32 from the rounded values; compared with float64 on the same values
+    case = make_case(dtype=dtype)
+    exact = {k: (None if v is None else v.double()) for k, v in case.items()}
+    cot = torch.randn(2, 4, 10, 12, dtype=torch.float64).to(dtype).double()  # representable in dtype
+    out_ref, g_ref, _ = run_conv(ref.epipolar_deform_conv, exact, cot)
+    out_ext, g_ext, _ = run_conv(ext.epipolar_deform_conv, case, cot)
+    assert out_ext.dtype == dtype
+    assert_close_scaled(out_ext, out_ref, tol, f"forward {dtype}")
+    for name in g_ref:
+        assert g_ext[name].dtype == dtype
+        assert_close_scaled(g_ext[name], g_ref[name], tol, f"grad {name} {dtype}")
+
+
+def test_cpu_deform_conv_inside_autocast(ext):
+    # autocast must not reach the kernel's own camera products (it would make them bfloat16)
+    case = make_case(dtype=torch.float32)
+    low = dict(case, src_feat=case["src_feat"].bfloat16(), weight=case["weight"].bfloat16(),
+               bias=case["bias"].bfloat16())
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = ext.epipolar_deform_conv(**low)
+    exact = {k: (None if v is None else v.double()) for k, v in low.items()}
+    assert out.dtype == torch.bfloat16
+    assert_close_scaled(out, ref.epipolar_deform_conv(**exact), 3e-2, "forward under autocast")
+
+
+def test_cpu_deform_conv_float64_cameras_with_float32_features(ext):
+    # float32 features with float64 cameras and a float64 hypothesis: geometry runs in float32
+    case = make_case(dtype=torch.float32)
+    case64 = make_case(dtype=torch.float64)
+    for k in ("inv_depth", "K_ref_inv", "K_src", "R", "t"):
+        case[k] = case64[k]
+    out = ext.epipolar_deform_conv(**case)
+    expected = ref.epipolar_deform_conv(**case64)
+    assert out.dtype == torch.float32
+    assert_close_scaled(out, expected, 2e-4, "forward with float64 cameras")
+
+
+# ----------------------------------------------------------------------------------- update, entropy
+def make_update(B=2, S=3, H=5, W=7, dtype=torch.float32, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    inv = (0.2 + torch.rand(B, 1, H, W, generator=g, dtype=torch.float64)).to(dtype)
+    masks = torch.rand(B, S, H, W, generator=g, dtype=torch.float64).to(dtype)
+    logits = (3 * torch.randn(B, S, H, W, generator=g, dtype=torch.float64)).to(dtype)
+    step = -(0.1 + torch.rand(B, generator=g, dtype=torch.float64)).to(dtype)
+    return inv, masks, logits, step
+
+
+@pytest.mark.parametrize("fusion", ["wnet", "mean"])
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-6), (torch.float64, 1e-13)])
+def test_cpu_hypothesis_update_matches_reference(ext, fusion, dtype, tol):
+    inv, masks, logits, step = make_update(dtype=dtype)
+    logits_arg = logits if fusion == "wnet" else None
+    h_ref, hs_ref = ref.hypothesis_update(inv, masks, logits_arg, step, fusion)
+    h_ext, hs_ext = ext.hypothesis_update(inv, masks, logits_arg, step, fusion)
+    assert h_ext.dtype == h_ref.dtype and hs_ext.dtype == hs_ref.dtype
+    assert h_ext.shape == h_ref.shape and hs_ext.shape == hs_ref.shape
+    assert_close_scaled(h_ext, h_ref, tol, "H_next")
+    assert_close_scaled(hs_ext, hs_ref, tol, "H_s")
+    fused, none = ext.hypothesis_update_fused(inv, masks, logits_arg, step, fusion, write_per_source=False)
+    assert none is None
+    assert torch.equal(fused, h_ext)
+
+
+def test_cpu_hypothesis_update_mixed_dtypes_and_extreme_logits(ext):
+    inv, masks, logits, step = make_update(dtype=torch.float32, seed=2)
+    logits[0, 0] = 80.0  # exp(-80) underflows in a naive float32 normalisation
+    logits[0, 1] = -80.0
+    masks16 = masks.half()
+    h_ref, hs_ref = ref.hypothesis_update(inv, masks16, logits, step)
+    h_ext, hs_ext = ext.hypothesis_update(inv, masks16, logits, step)
+    assert h_ext.dtype == torch.float32
+    assert torch.isfinite(h_ext).all()
+    assert_close_scaled(h_ext, h_ref, 1e-6, "H_next")
+    assert_close_scaled(hs_ext, hs_ref, 1e-6, "H_s")
+
+
+def test_hypothesis_update_uses_reference_when_a_gradient_is_needed(ext):
+    inv, masks, logits, step = make_update()
+    masks.requires_grad_(True)
+    h, _ = ext.hypothesis_update(inv, masks, logits, step)
+    assert h.grad_fn is not None
+    (grad,) = torch.autograd.grad(h.sum(), masks)
+    h_ref, _ = ref.hypothesis_update(inv, masks, logits, step)
+    (grad_ref,) = torch.autograd.grad(h_ref.sum(), masks)
+    assert torch.allclose(grad, grad_ref)
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-12), (torch.float32, 1e-6)])
+def test_cpu_entropy_matches_reference(ext, dtype, tol):
+    g = torch.Generator().manual_seed(0)
+    m = torch.rand(3, 4, 5, 6, generator=g, dtype=torch.float64)
+    m.view(-1)[:4] = torch.tensor([0.0, 1.0, 1e-9, 1.0 - 1e-9], dtype=torch.float64)
+    m = m.to(dtype).requires_grad_(True)
+    e_ref = ref.entropy(m)
+    e_ext = ext.entropy(m)
+    assert e_ext.dtype == dtype
+    assert_close_scaled(e_ext, e_ref, tol, "entropy")
+    cot = torch.randn(m.shape, generator=g, dtype=torch.float64).to(dtype)
+    (g_ref,) = torch.autograd.grad(e_ref, m, cot)
+    (g_ext,) = torch.autograd.grad(e_ext, m, cot)
+    assert_close_scaled(g_ext, g_ref, tol * 10, "entropy gradient")
+    assert (g_ext.view(-1)[:4] == 0).all()  # clamped entries get no gradient, as with torch.clamp
+
+
+def test_cpu_sigmoid_entropy_matches_reference(ext):
+    z = (4 * torch.randn(2, 3, 5, 7, dtype=torch.float64)).requires_grad_(True)
+    z.data.view(-1)[:2] = torch.tensor([40.0, -40.0], dtype=torch.float64)  # saturated masks
+    b_ext, e_ext = ext.sigmoid_entropy(z)
+    b_ref = torch.sigmoid(z)
+    e_ref = ref.entropy(b_ref)
+    assert_close_scaled(b_ext, b_ref, 1e-14, "masks")
+    assert_close_scaled(e_ext, e_ref, 1e-12, "entropy")
+    gb, ge = torch.randn_like(b_ref), torch.randn_like(e_ref)
+    (g_ref,) = torch.autograd.grad((b_ref * gb).sum() + (e_ref * ge).sum(), z)
+    (g_ext,) = torch.autograd.grad((b_ext * gb).sum() + (e_ext * ge).sum(), z)
+    assert_close_scaled(g_ext, g_ref, 1e-10, "gradient")
+
+
+# ----------------------------------------------------------------------------------- errors, loading
+def test_wrapper_rejects_bad_shapes_dtypes_and_devices(ext):
+    case = make_case(dtype=torch.float32)
+
+    def call(**over):
+        return ext.epipolar_deform_conv(**dict(case, **over))
+
+    with pytest.raises(ValueError, match=r"inv_depth must be \[N, 1, H, W\]"):
+        call(inv_depth=case["inv_depth"][:1])
+    with pytest.raises(ValueError, match=r"K_src must be \[N, 3, 3\]"):
+        call(K_src=case["K_src"][:, :2])
+    with pytest.raises(ValueError, match=r"t must be \[N, 3\]"):
+        call(t=case["t"][:, None])
+    with pytest.raises(ValueError, match=r"weight must be \[Cout, C, K\] with C = 3"):
+        call(weight=case["weight"][:, :2])
+    with pytest.raises(ValueError, match=r"1 <= K <= 25"):
+        call(weight=torch.zeros(4, 3, 26))
+    with pytest.raises(ValueError, match=r"bias must be \[Cout\]"):
+        call(bias=torch.zeros(5))
+    with pytest.raises(TypeError, match="src_feat must be a floating-point tensor"):
+        call(src_feat=case["src_feat"].to(torch.int32))
+    with pytest.raises(TypeError, match="R must be a torch.Tensor"):
+        call(R=[[1, 0, 0]])
+    with pytest.raises(ValueError, match="K_src is on meta but src/first input is on cpu"):
+        call(K_src=case["K_src"].to("meta"))
+    inv, masks, logits, step = make_update()
+    with pytest.raises(ValueError, match=r"masks must be \[B, S, H, W\]"):
+        ext.hypothesis_update(inv, masks[:, :, :2], logits, step)
+    with pytest.raises(ValueError, match="weights_logit is required"):
+        ext.hypothesis_update(inv, masks, None, step, "wnet")
+    with pytest.raises(ValueError, match="step must have B = 2 entries"):
+        ext.hypothesis_update(inv, masks, logits, torch.ones(3))
+    with pytest.raises(ValueError, match="unknown fusion mode 'max'"):
+        ext.hypothesis_update(inv, masks, logits, step, "max")
+    with pytest.raises(TypeError, match="entropy: masks must be a floating-point tensor"):
+        ext.entropy(torch.zeros(3, dtype=torch.int64))
+    with pytest.raises(ValueError) as info:
+        call(R=case["R"][:1])
+    assert "\n" not in str(info.value) and str(info.value).startswith("epipolar_deform_conv: R must be")
+
+
+def test_available_reports_one_line_and_required_raises(ext, monkeypatch, capsys):
+    saved = (_ext._module, _ext._error, _ext._tried, _ext._notified)
+    monkeypatch.setattr(_ext, "_load_prebuilt", lambda: (None, "no usable prebuilt ibmvs._C (simulated)"))
+    monkeypatch.setattr(_ext, "_load_jit", lambda: (None, "JIT build failed: simulated"))
+    try:
+        _ext.reset_for_tests()
+        with pytest.raises(ImportError, match=r"^ibmvs: compiled extension unavailable \(JIT build failed: simulated"):
+            _ext.available(required=True)
+        with pytest.raises(ImportError, match="compiled extension unavailable"):
+            ops.epipolar_deform_conv(**make_case(dtype=torch.float32), backend="ext")
+        capsys.readouterr()
+        assert _ext.available(required=False) is False
+        assert _ext.available(required=False) is False
+        assert ops.resolved_backend("auto") == "torch"
+        err = capsys.readouterr().err
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert len(lines) == 1, err
+        assert lines[0].startswith("ibmvs: compiled extension unavailable (") and "pure-PyTorch" in lines[0]
+    finally:
+        _ext._module, _ext._error, _ext._tried, _ext._notified = saved
+
+
+def test_prebuilt_module_is_checked_for_torch_version_and_staleness(monkeypatch):
+    from types import SimpleNamespace
+
+    current = SimpleNamespace(torch_version=_ext._torch_major_minor(), source_digest="x" + _ext._source_digest())
+    modules = {"current": current,
+               "stale": SimpleNamespace(torch_version=current.torch_version, source_digest="x0000000000000000"),
+               "other_torch": SimpleNamespace(torch_version="1.0", source_digest=current.source_digest)}
+    for name, mod in modules.items():
+        monkeypatch.setattr(_ext.importlib, "import_module", lambda _name, mod=mod: mod)
+        loaded, reason = _ext._load_prebuilt()
+        if name == "current":
+            assert loaded is mod and reason is None
+        else:
+            assert loaded is None
+            assert ("older than the sources" if name == "stale" else "built for torch 1.0") in reason
+
+
+def test_dispatcher_routes_to_the_extension(ext):
+    assert ops.resolved_backend("ext") == "ext"
+    case = make_case(dtype=torch.float64)
+    a = ops.epipolar_deform_conv(**case, backend="ext")
+    b = ops.epipolar_deform_conv(**case, backend="torch")
+    assert_close_scaled(a, b, 1e-10, "dispatcher ext vs torch")
+
+
+# ----------------------------------------------------------------------------------- CUDA
+def _to(case, device, dtype=None):
+    out = {}
+    for k, v in case.items():
+        if v is None:
+            out[k] = None
+        elif k in ("src_feat", "weight", "bias") and dtype is not None:
+            out[k] = v.to(device=device, dtype=dtype)
+        else:
+            out[k] = v.to(device=device, dtype=torch.float32)
+    return out
+
+
+@cuda
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 2e-4), (torch.float16, 4e-3), (torch.bfloat16, 3e-2)])
+@pytest.mark.parametrize("shape", [
+    dict(N=2, C=8, Hs=24, Ws=32, H=16, W=20, Cout=8),
+    dict(N=3, C=5, Hs=41, Ws=29, H=37, W=53, Cout=7),  # odd sizes, padded output tile
+    dict(N=2, C=32, Hs=19, Ws=23, H=17, W=21, Cout=40),  # two tiles, large shared memory
+])
+def test_cuda_deform_conv_matches_reference(ext, dtype, tol, shape):
+    if not _cuda_ok():
+        pytest.skip("the extension has no CUDA kernels")
+    case64 = make_case(**shape, seed=7)
+    case = _to(case64, "cuda", dtype)
+    # the reference in float64 on the CPU, from the values rounded to `dtype`
+    exact = {k: (None if v is None else v.detach().cpu().double()) for k, v in case.items()}
+    cot_shape = (shape["N"], shape["Cout"], shape["H"], shape["W"])
+    cot = torch.randn(cot_shape, dtype=torch.float64).to(dtype).double()  # representable in dtype
+    out_ref, g_ref, _ = run_conv(ref.epipolar_deform_conv, exact, cot)
+    out_ext, g_ext, _ = run_conv(ext.epipolar_deform_conv, case, cot)
+    assert out_ext.dtype == dtype and out_ext.device.type == "cuda"
+    assert_close_scaled(out_ext, out_ref, tol, f"forward {dtype}")
+    for name in g_ref:
+        assert g_ext[name].dtype == dtype
+        assert_close_scaled(g_ext[name], g_ref[name], tol * (4 if name != "src_feat" else 1), f"grad {name} {dtype}")
+
+
+@cuda
+@pytest.mark.gpu
+def test_cuda_deform_conv_noncontiguous_and_float64(ext):
+    if not _cuda_ok():
+        pytest.skip("the extension has no CUDA kernels")
+    case = {k: (None if v is None else v.cuda()) for k, v in make_case(N=2, C=4, Hs=15, Ws=18, H=9, W=11, Cout=3).items()}
+    nc = dict(case)
+    nc["src_feat"] = case["src_feat"].transpose(2, 3).contiguous().transpose(2, 3)
+    nc["weight"] = case["weight"].transpose(0, 1).contiguous().transpose(0, 1)
+    assert not nc["src_feat"].is_contiguous()
+    out_ref, g_ref, cot = run_conv(ref.epipolar_deform_conv, case)
+    out_ext, g_ext, _ = run_conv(ext.epipolar_deform_conv, nc, cot)
+    assert_close_scaled(out_ext, out_ref, 1e-10, "forward float64 CUDA")
+    for name in g_ref:
+        assert_close_scaled(g_ext[name], g_ref[name], 1e-10, f"grad {name} float64 CUDA")
+
+
+@cuda
+@pytest.mark.gpu
+@pytest.mark.parametrize("fusion", ["wnet", "mean"])
+@pytest.mark.parametrize("mask_dtype", [torch.float32, torch.float16, torch.bfloat16])
+def test_cuda_update_and_entropy_match_reference(ext, fusion, mask_dtype):
+    if not _cuda_ok():
+        pytest.skip("the extension has no CUDA kernels")
+    inv, masks, logits, step = make_update(B=2, S=4, H=37, W=53)
+    masks, logits = masks.to(mask_dtype), logits.to(mask_dtype)
+    lg = logits if fusion == "wnet" else None
+    h_ref, hs_ref = ref.hypothesis_update(inv, masks, lg, step, fusion)
+    h_ext, hs_ext = ext.hypothesis_update(inv.cuda(), masks.cuda(), None if lg is None else lg.cuda(), step.cuda(), fusion)
+    assert_close_scaled(h_ext, h_ref, 1e-6, "H_next CUDA")
+    assert_close_scaled(hs_ext, hs_ref, 1e-6, "H_s CUDA")
+    fused, none = ext.hypothesis_update_fused(inv.cuda(), masks.cuda(), None if lg is None else lg.cuda(), step.cuda(),
+                                              fusion)
+    assert none is None and torch.equal(fused, h_ext)
+    m = masks.float().clamp(0.01, 0.99).to(mask_dtype)  # away from the float16 clamp bound
+    e_ext = ext.entropy(m.cuda())
+    assert e_ext.dtype == mask_dtype
+    assert_close_scaled(e_ext, ref.entropy(m.double()), {torch.float32: 1e-6}.get(mask_dtype, 1e-2), "entropy CUDA")
+
+
+# ----------------------------------------------------------------------------------- model level
+def _look_at(center, target):
+    center, target = (torch.tensor(v, dtype=torch.float64) for v in (center, target))
+    z = target - center
+    z = z / z.norm()
+    x = torch.linalg.cross(torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64), z)
+    x = x / x.norm()
+    y = torch.linalg.cross(z, x)
+    R = torch.stack([x, y, z])
+    return R, -R @ center
+
+
+def test_model_backend_ext_matches_torch(ext):
+    model_mod = pytest.importorskip("ibmvs.model")
+    if not hasattr(model_mod, "IBMVS") or not hasattr(model_mod, "ViewCameras"):
+        pytest.skip("ibmvs.model.IBMVS is not available yet")
+    IBMVS, ModelConfig, ViewCameras = model_mod.IBMVS, model_mod.ModelConfig, model_mod.ViewCameras
+    torch.manual_seed(0)
+    model = IBMVS(ModelConfig(iterations=3)).eval()
+    H, W, S = 32, 48, 2
+    K = intrinsic_matrix(40.0, 40.0, W / 2, H / 2)
+    Rr, tr = _look_at([0.0, 0.0, 0.0], [0.0, 0.0, 2.0])
+    poses = [_look_at([0.15 * math.cos(a), 0.05 * math.sin(a), 0.0], [0.0, 0.0, 2.0]) for a in (0.3, 2.5)]
+    R, t = relative_pose(Rr, tr, torch.stack([p[0] for p in poses]), torch.stack([p[1] for p in poses]))
+    cams = ViewCameras(K[None].float(), K.expand(1, S, 3, 3).float(), R[None].float(), t[None].float())
+    ref_img, src_img = torch.rand(1, 3, H, W), torch.rand(1, S, 3, H, W)
+    d_min, d_max = torch.tensor([1.0]), torch.tensor([4.0])
+    previous = ops.get_backend()
+    try:
+        outs = {}
+        for backend in ("torch", "ext"):
+            ops.set_backend(backend)
+            with torch.no_grad():
+                outs[backend] = model(ref_img, src_img, cams, d_min, d_max, return_history=True)
+    finally:
+        ops.set_backend(previous)
+    a, b = outs["torch"], outs["ext"]
+    assert torch.isfinite(b.inv_depth).all()
+    assert_close_scaled(b.inv_depth, a.inv_depth, 1e-4, "model inverse depth ext vs torch")
+    for it_a, it_b in zip(a.history, b.history):
+        for la, lb in zip(it_a.levels, it_b.levels):
+            assert_close_scaled(lb.masks, la.masks, 1e-4, f"masks at iteration {it_a.t}")

@@ -1,0 +1,398 @@
+"""Training (Sec. 4.1): losses, the three stages, the trainer's resume, the ``train`` command."""
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from ibmvs import ops
+from ibmvs.errors import InputError
+from ibmvs.model import IBMVS, LevelOutput, ModelConfig, load_model
+from ibmvs.train.config import TrainConfig
+from ibmvs.train.losses import ground_truth_pyramid, gt_mask, multilevel_loss
+from ibmvs.train.loop import BatchStream, Trainer
+from ibmvs.train.stages import STAGE_LOSSES, pick_sources, trainable_parameters
+from tests.test_model import rig_cameras, small_rig
+
+H, W = 32, 32
+#: A narrow network keeps these CPU tests fast; the stages do not depend on the widths.
+TINY = {"features": (8, 4, 2), "fpn_base_channels": 4}
+
+
+def tiny_model() -> IBMVS:
+    return IBMVS(ModelConfig(**TINY))
+
+
+@pytest.fixture(autouse=True)
+def torch_ops():
+    """The pure-PyTorch ops (no extension build inside these tests), one CPU thread."""
+    previous, threads = ops.get_backend(), torch.get_num_threads()
+    ops.set_backend("torch")
+    torch.set_num_threads(1)  # tiny tensors: thread hand-offs cost more than they save on a busy machine
+    yield
+    ops.set_backend(previous)
+    torch.set_num_threads(threads)
+
+
+def tiny_sample(S: int, seed: int = 0, H: int = H, W: int = W) -> dict:
+    """A hand-built sample: random images, a small rig, a GT depth of two planes with a hole."""
+    g = torch.Generator().manual_seed(seed)
+    K, ref, srcs = small_rig(S, H, W)
+    cams = rig_cameras(K, ref, srcs)
+    depth = torch.full((H, W), 1.6)
+    depth[:, W // 2:] = 2.8
+    depth[: H // 4, : W // 4] = 0.0  # invalid
+    return {
+        "ref_image": torch.rand(3, H, W, generator=g), "src_images": torch.rand(S, 3, H, W, generator=g),
+        "ref_K": cams.K_ref[0], "src_K": cams.K_src[0], "rel_R": cams.R[0], "rel_t": cams.t[0],
+        "ref_depth": depth, "depth_min": torch.tensor(1.0), "depth_max": torch.tensor(4.0),
+    }
+
+
+def batch_of(*samples) -> dict:
+    return {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
+
+
+class ListDataset(torch.utils.data.Dataset):
+    """A finite dataset of fixed samples (with the ``set_epoch`` hook the trainer calls)."""
+
+    def __init__(self, samples):
+        self.samples = samples
+
+    def __len__(self):
+        return len(self.samples)
+
+    def set_epoch(self, epoch):
+        pass
+
+    def __getitem__(self, i):
+        return self.samples[i]
+
+
+# ------------------------------------------------------------------------------------ losses
+def test_gt_mask_direction():
+    depth = torch.tensor([[1.0, 2.0, 3.0, 5.0]]).expand(4, 4)[None]
+    gt = ground_truth_pyramid(depth)
+    hyp = torch.full((1, 1, 4, 4), 1.0 / 2.5)  # hypothesis depth h = 2.5
+    mask = gt_mask(gt.inv_depth[-1], hyp)[0, 0, 0]
+    # B_GT = 1 where the GT depth is in front of (closer than) the hypothesis: d_GT < h
+    assert mask.tolist() == [1.0, 1.0, 0.0, 0.0]
+
+
+def test_ground_truth_pyramid_blocks():
+    g = torch.Generator().manual_seed(3)
+    depth = 1.0 + 3.0 * torch.rand(1, 8, 8, generator=g, dtype=torch.float64)
+    depth[0, 0, 1] = 0.0  # invalidates the first 2x2 block and the first 4x4 block
+    gt = ground_truth_pyramid(depth)
+    inv = 1.0 / np.where(depth[0].numpy() > 0, depth[0].numpy(), np.nan)
+    assert gt.valid[1][0, 0].tolist()[0][:2] == [False, True]
+    assert gt.valid[0][0, 0].tolist() == [[False, True], [True, True]]
+    np.testing.assert_allclose(gt.inv_depth[1][0, 0, 0, 1].item(), inv[0:2, 2:4].mean(), rtol=1e-12)
+    np.testing.assert_allclose(gt.inv_depth[0][0, 0, 1, 1].item(), inv[4:8, 4:8].mean(), rtol=1e-12)
+    assert gt.valid[2][0, 0].sum() == 63
+
+
+def test_multilevel_loss_equals_float64_hand_computation():
+    g = torch.Generator().manual_seed(0)
+    B, S, Hh, Ww = 2, 3, 8, 12
+    depth = 1.0 + 4.0 * torch.rand(B, Hh, Ww, generator=g, dtype=torch.float64)
+    depth[0, 2:5, 3:7] = 0.0
+    depth[1, :, :2] = float("nan")
+    hyp = 1.0 / (1.0 + 4.0 * torch.rand(B, 1, Hh, Ww, generator=g, dtype=torch.float64))
+    masks = [torch.rand(B, S, Hh // 4 * 2 ** l, Ww // 4 * 2 ** l, generator=g, dtype=torch.float64) for l in range(3)]
+    masks[2][0, 0, 0, 0] = 0.0  # exercises the clamp
+    lam = (0.25, 0.5, 1.0)
+    eps = 1e-6
+    out = multilevel_loss(masks, hyp, ground_truth_pyramid(depth), lam, eps)
+
+    d = depth.numpy()
+    Hy = hyp.numpy()[:, 0]
+    expected = 0.0
+    for l in range(3):
+        f = 2 ** (2 - l)
+        level = 0.0
+        for b in range(B):
+            total, count = 0.0, 0
+            for i in range(Hh // f):
+                for j in range(Ww // f):
+                    block = d[b, i * f:(i + 1) * f, j * f:(j + 1) * f]
+                    if not (np.isfinite(block).all() and (block > 0).all()):
+                        continue
+                    gt_inv = np.mean(1.0 / block)
+                    h_inv = Hy[b, i * f:(i + 1) * f, j * f:(j + 1) * f].mean()
+                    y = 1.0 if gt_inv > h_inv else 0.0
+                    count += 1
+                    for s in range(S):
+                        p = min(max(masks[l][b, s, i, j].item(), eps), 1 - eps)
+                        total += -(y * math.log(p) + (1 - y) * math.log(1 - p))
+            level += total / count / B
+        np.testing.assert_allclose(out.levels[l].item(), level, rtol=1e-10)
+        expected += lam[l] * level
+    np.testing.assert_allclose(out.total.item(), expected, rtol=1e-10)
+
+
+# ------------------------------------------------------------------------------------ stages
+@pytest.fixture(scope="module")
+def tiny_batches():
+    return {1: batch_of(tiny_sample(1)), 2: batch_of(tiny_sample(2)), 4: batch_of(tiny_sample(4))}
+
+
+@pytest.mark.parametrize("stage", [1, 2, 3])
+def test_each_stage_overfits_a_tiny_batch(stage, tiny_batches):
+    torch.manual_seed(0)
+    model = tiny_model()
+    cfg = TrainConfig.for_stage(stage, iterations=3, lr=1e-3, num_sources=2 if stage == 3 else None)
+    batch = tiny_batches[cfg.num_sources]
+    loss_fn = STAGE_LOSSES[stage]
+    params = trainable_parameters(model, stage)
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+
+    def loss():  # fixed batch and fixed random draws (the same D_rand / t / sources each time)
+        return loss_fn(model, batch, cfg, torch.Generator().manual_seed(1)).loss
+
+    with torch.no_grad():
+        before = loss().item()
+    for _ in range(15):
+        opt.zero_grad()
+        loss().backward()
+        opt.step()
+    with torch.no_grad():
+        after = loss().item()
+    assert after < 0.8 * before, (before, after)
+
+
+def test_stage1_hypothesis_is_constant_and_uniform_in_inverse_depth(tiny_batches, monkeypatch):
+    model = tiny_model()
+    seen = []
+    decide = model.decide
+    monkeypatch.setattr(model, "decide", lambda ctx, h: seen.append(h.clone()) or decide(ctx, h))
+    cfg = TrainConfig.for_stage(1)
+    for k in range(20):
+        with torch.no_grad():
+            STAGE_LOSSES[1](model, tiny_batches[1], cfg, torch.Generator().manual_seed(k))
+    vals = torch.stack([h.flatten()[0] for h in seen])
+    assert all((h == h.flatten()[0]).all() for h in seen)  # constant over the image
+    assert vals.min() >= 1 / 4.0 and vals.max() <= 1 / 1.0  # within [D_max, D_min]
+    assert vals.max() - vals.min() > 0.3  # spread over the range
+
+
+def test_stage2_iterates_without_gradient_across_iterations(tiny_batches, monkeypatch):
+    model = tiny_model()
+    seen = []
+    decide = model.decide
+    monkeypatch.setattr(model, "decide", lambda ctx, h: seen.append(h) or decide(ctx, h))
+    cfg = TrainConfig.for_stage(2, iterations=4)
+    out = STAGE_LOSSES[2](model, tiny_batches[1], cfg, torch.Generator().manual_seed(0))
+    assert len(seen) == 4 and len(out.info["per_iteration"]) == 4
+    assert all(not h.requires_grad and h.grad_fn is None for h in seen)
+    # H^0 is the middle of the inverse range, and each step moves by at most R / 2^(t+1)
+    np.testing.assert_allclose(seen[0].flatten()[0].item(), (1.0 + 0.25) / 2, rtol=1e-6)
+    for t in range(3):
+        assert (seen[t + 1] - seen[t]).abs().max() <= 0.375 / 2 ** (t + 1) + 1e-6
+    np.testing.assert_allclose(out.loss.item(), sum(out.info["per_iteration"]).item(), rtol=1e-5)
+    out.loss.backward()  # the loss is differentiable through every iteration's decision
+
+
+class FakeNet(torch.nn.Module):
+    """Stands in for IBMVS: fixed masks/weights with a learnable scale, records its calls."""
+
+    def __init__(self, S):
+        super().__init__()
+        g = torch.Generator().manual_seed(5)
+        self.masks = [torch.rand(1, S, H // 4 * 2 ** l, W // 4 * 2 ** l, generator=g, dtype=torch.float64) for l in range(3)]
+        self.w = [torch.randn(1, S, H // 4 * 2 ** l, W // 4 * 2 ** l, generator=g, dtype=torch.float64) for l in range(3)]
+        self.scale = torch.nn.Parameter(torch.ones((), dtype=torch.float64))
+        self.calls = []
+
+    def encode(self, images):
+        from ibmvs.model.network import Features
+        return Features([images[:, :1]] * 3)
+
+    def prepare(self, ref, src, cams):
+        return type("Ctx", (), {"B": 1, "S": cams.K_src.shape[1]})()
+
+    def decide(self, ctx, h):
+        self.calls.append((h.detach().clone(), torch.is_grad_enabled()))
+        return [LevelOutput(m * self.scale, w * self.scale) for m, w in zip(self.masks, self.w)]
+
+
+def test_stage3_loss_is_individual_plus_fused_at_one_iteration(tiny_batches):
+    net = FakeNet(4)
+    cfg = TrainConfig.for_stage(3, iterations=8)
+    batch = {k: v.double() for k, v in tiny_batches[4].items()}
+    rand = torch.Generator().manual_seed(11)
+    out = STAGE_LOSSES[3](net, batch, cfg, rand)
+    t = out.info["t"]
+    assert 0 <= t < 8 and len(net.calls) == t + 1
+    assert [c[1] for c in net.calls] == [False] * t + [True]  # iterations before t run without gradients
+    # the hypothesis at t follows the inference update (Eq. 2 and 3 with the W-Net weights)
+    H_ref = net.calls[0][0]
+    for k in range(t):
+        H_ref, _ = ops.hypothesis_update(H_ref, net.masks[2], net.w[2], torch.tensor([-0.375 / 2 ** (k + 1)], dtype=torch.float64))
+    torch.testing.assert_close(net.calls[-1][0], H_ref)
+    gt = ground_truth_pyramid(batch["ref_depth"])
+    individual = multilevel_loss(net.masks, H_ref, gt).total
+    fused = multilevel_loss([ops.fuse_masks(m, w) for m, w in zip(net.masks, net.w)], H_ref, gt).total
+    torch.testing.assert_close(out.loss, individual + fused)
+    # several draws give several t
+    ts = {STAGE_LOSSES[3](FakeNet(4), batch, cfg, torch.Generator().manual_seed(k)).info["t"] for k in range(30)}
+    assert len(ts) >= 5
+
+
+@pytest.mark.parametrize("stage", [1, 2, 3])
+def test_which_networks_get_gradients(stage, tiny_batches):
+    torch.manual_seed(0)
+    model = IBMVS()  # the default network
+    cfg = TrainConfig.for_stage(stage, iterations=2, num_sources=2 if stage == 3 else None)
+    trainable_parameters(model, stage)
+    STAGE_LOSSES[stage](model, tiny_batches[cfg.num_sources], cfg, torch.Generator().manual_seed(1)).loss.backward()
+    wnet_grads = [p.grad for p in model.wnets.parameters()]
+    dnet_grads = [p.grad for p in model.dnets.parameters()]
+    assert any(g is not None and g.abs().sum() > 0 for g in dnet_grads)
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.fpn.parameters())
+    if stage == 3:
+        assert sum(int(g is not None and g.abs().sum() > 0) for g in wnet_grads) >= len(wnet_grads) // 2
+    else:
+        assert all(g is None for g in wnet_grads)
+
+
+def test_pick_sources_draws_per_sample():
+    batch = batch_of(tiny_sample(4, 0), tiny_sample(4, 1))
+    picked = pick_sources(batch, 2, torch.Generator().manual_seed(0))
+    assert picked["src_images"].shape == (2, 2, 3, H, W) and picked["rel_t"].shape == (2, 2, 3)
+    for b in range(2):
+        for s in range(2):  # every picked source is one of that sample's sources, consistently
+            k = [i for i in range(4) if torch.equal(batch["rel_t"][b, i], picked["rel_t"][b, s])]
+            assert len(k) == 1 and torch.equal(batch["src_images"][b, k[0]], picked["src_images"][b, s])
+
+
+# ------------------------------------------------------------------------------------ config
+def test_config_defaults_follow_the_paper():
+    c1, c2, c3 = (TrainConfig.for_stage(s) for s in (1, 2, 3))
+    assert (c1.lr, c2.lr, c3.lr) == (1e-4, 1e-4, 1e-5)
+    assert (c1.num_sources, c2.num_sources, c3.num_sources) == (1, 1, 4)
+    assert c1.level_weights == (0.25, 0.5, 1.0) and c2.iterations == 8 and c1.batch_size == 1
+    assert TrainConfig.from_dict(json.loads(json.dumps(c3.to_dict()))) == c3
+    with pytest.raises(InputError, match="width"):
+        TrainConfig.for_stage(1, width=30)
+    with pytest.raises(InputError, match="stage"):
+        TrainConfig.for_stage(4)
+
+
+# ------------------------------------------------------------------------------------ trainer
+def test_batch_stream_epochs_cover_the_dataset():
+    data = ListDataset([{"x": torch.tensor(float(i))} for i in range(5)])
+    stream = BatchStream(data, 2, seed=0, device=torch.device("cpu"))
+    assert stream.steps_per_epoch == 2
+    first = [i for s in range(2) for i in stream.indices(s)[1]]
+    second = [i for s in range(2, 4) for i in stream.indices(s)[1]]
+    assert len(set(first)) == 4 and len(set(second)) == 4 and stream.indices(2)[0] == 1
+    assert stream.indices(3) == BatchStream(data, 2, 0, torch.device("cpu")).indices(3)
+
+
+def test_batch_stream_workers_give_the_same_batches():
+    data = ListDataset([{"x": torch.tensor([float(i)])} for i in range(5)])
+    plain = BatchStream(data, 2, seed=4, device=torch.device("cpu"))
+    workers = BatchStream(data, 2, seed=4, device=torch.device("cpu"), num_workers=1)
+    it = workers.iterate(1)  # starts mid-epoch, crosses into the next epochs
+    for step in range(1, 6):
+        got_step, batch = next(it)
+        assert got_step == step and torch.equal(batch["x"], plain.batch(step)["x"])
+
+
+def _trainer_cfg(**kw):
+    base = dict(model=dict(TINY), iterations=2, lr=1e-3, max_steps=4, checkpoint_every=100, log_every=1, val_scenes=0, device="cpu",
+                width=W, height=H)
+    base.update(kw)
+    return TrainConfig.for_stage(kw.pop("stage", 2), **{k: v for k, v in base.items() if k != "stage"})
+
+
+def test_resume_reproduces_an_uninterrupted_run(tmp_path):
+    data = ListDataset([tiny_sample(1, seed=k) for k in range(3)])
+    cfg = _trainer_cfg(stage=2)
+    straight = Trainer(cfg, tmp_path / "a", progress=False, log=lambda m: None, dataset=data)
+    assert straight.run()["status"] == "done"
+
+    first = Trainer(cfg, tmp_path / "b", progress=False, log=lambda m: None, dataset=data)
+    assert first.run(stop_at=2) == {"status": "paused", "step": 2, "final": None, "validation": None}
+    assert not (tmp_path / "b" / "final.pt").exists()
+    logs = []
+    second = Trainer(cfg, tmp_path / "b", resume=True, progress=False, log=logs.append, dataset=data)
+    assert second.step == 2 and any("step 2" in m for m in logs)
+    assert second.run()["status"] == "done"
+    a = load_model(tmp_path / "a" / "final.pt").state_dict()
+    b = load_model(tmp_path / "b" / "final.pt").state_dict()
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert any(not torch.equal(a[k], v) for k, v in tiny_model().state_dict().items())  # training changed something
+    steps = [json.loads(x)["step"] for x in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [1, 2, 3, 4]
+    # the stream settings cannot change on resume
+    with pytest.raises(InputError, match="lr"):
+        Trainer(_trainer_cfg(stage=2, lr=5e-4), tmp_path / "b", resume=True, progress=False, log=lambda m: None, dataset=data)
+
+
+def test_stage1_and_2_leave_wnet_untouched_and_stage3_trains_it(tmp_path):
+    data = ListDataset([tiny_sample(2, seed=k) for k in range(2)])
+    for stage in (1, 3):
+        cfg = _trainer_cfg(stage=stage, max_steps=2, iterations=2, num_sources=2 if stage == 3 else None)
+        tr = Trainer(cfg, tmp_path / f"s{stage}", progress=False, log=lambda m: None, dataset=data)
+        w0 = [p.detach().clone() for p in tr.model.wnets.parameters()]
+        d0 = [p.detach().clone() for p in tr.model.dnets.parameters()]
+        tr.run()
+        w_changed = any(not torch.equal(a, b) for a, b in zip(w0, tr.model.wnets.parameters()))
+        assert any(not torch.equal(a, b) for a, b in zip(d0, tr.model.dnets.parameters()))
+        assert w_changed == (stage == 3)
+
+
+def test_init_loads_the_previous_stage(tmp_path):
+    data = ListDataset([tiny_sample(1)])
+    t1 = Trainer(_trainer_cfg(stage=1, max_steps=1), tmp_path / "s1", progress=False, log=lambda m: None, dataset=data)
+    t1.run()
+    cfg2 = _trainer_cfg(stage=2, max_steps=1, init=str(tmp_path / "s1" / "final.pt"))
+    t2 = Trainer(cfg2, tmp_path / "s2", progress=False, log=lambda m: None, dataset=data)
+    for k, v in load_model(tmp_path / "s1" / "final.pt").state_dict().items():
+        assert torch.equal(t2.model.state_dict()[k], v)
+
+
+# ------------------------------------------------------------------------------------ CLI
+def test_cli_train_writes_the_run_folder(tmp_path):
+    from ibmvs_cli.main import cli
+
+    out = tmp_path / "run"
+    args = ["train", "--stage", "1", "--out", str(out), "--steps", "2", "--size", "48x32", "--device", "cpu",
+            "--val-scenes", "1", "--log-every", "1", "--no-progress", "--features", "8,4,2"]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 0, res.output
+    for name in ("metrics.jsonl", "config.json", "last.pt", "final.pt"):
+        assert (out / name).is_file(), name
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    train = [r for r in lines if r["type"] == "train"]
+    val = [r for r in lines if r["type"] == "val"]
+    assert [r["step"] for r in train] == [1, 2] and all(math.isfinite(r["loss"]) for r in train)
+    assert set(train[0]) >= {"loss", "levels", "lr", "time"} and train[0]["lr"] == 1e-4
+    assert len(val) == 1 and {"object", "room"} <= set(val[0]) and 0 <= val[0]["object"]["under_1"] <= 1
+    cfg = json.loads((out / "config.json").read_text())
+    assert (cfg["width"], cfg["height"], cfg["max_steps"], cfg["stage"]) == (48, 32, 2, 1)
+    assert isinstance(load_model(out / "final.pt"), IBMVS)
+    # resume with a larger step budget continues at step 2
+    res = CliRunner().invoke(cli, ["train", "--stage", "1", "--out", str(out), "--resume", "--steps", "3",
+                                   "--no-progress", "--val-scenes", "0"])
+    assert res.exit_code == 0, res.output
+    assert "step 3/3" in res.output
+    steps = [json.loads(x)["step"] for x in (out / "metrics.jsonl").read_text().splitlines() if '"train"' in x]
+    assert steps == [1, 2, 3]
+
+
+def test_cli_train_bad_option_is_one_line_error(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "ibmvs_cli", "train", "--stage", "1", "--out", str(tmp_path / "r"),
+                           "--size", "50x32", "--device", "cpu"], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == ["error: training config: width must be a positive multiple of 16, got 50"]

@@ -17,7 +17,7 @@ VERSION = "0.1.0"
 # the pure-PyTorch ops (see ibmvs/ops/_ext.py).
 _CPP_SOURCES = ["ops.cpp", "ext.cpp", "epipolar_conv_cpu.cpp", "update_entropy_cpu.cpp"]
 _CUDA_SOURCES = ["epipolar_conv_cuda.cu", "update_entropy_cuda.cu"]
-_HEADERS = ["epipolar_conv.h", "epipolar_geometry.h", "update_entropy.h"]
+_HEADERS = ["cpu_math.h", "epipolar_conv.h", "epipolar_geometry.h", "update_entropy.h"]
 
 
 def _source_digest() -> str:
@@ -58,7 +58,8 @@ def _extension_build():
             sources=[os.path.join("csrc", n) for n in _CPP_SOURCES + (_CUDA_SOURCES if cuda else [])],
             include_dirs=[os.path.join(os.path.dirname(os.path.abspath(__file__)), "csrc")],
             define_macros=[("IBMVS_SOURCE_DIGEST", "x" + _source_digest())],
-            extra_compile_args={"cxx": ["-O3"] + defines, "nvcc": ["-O3", "--expt-relaxed-constexpr"] + defines},
+            extra_compile_args={"cxx": ["-O3", "-fno-trapping-math"] + defines,
+                                "nvcc": ["-O3", "--expt-relaxed-constexpr"] + defines},
         )
         return CUDAExtension(**kwargs) if cuda else CppExtension(**kwargs)
 

@@ -70,8 +70,11 @@ def sync(device):
         torch.cuda.synchronize(device)
 
 
+CPU_CLOCK = time.perf_counter  # --cpu-timer process: time.process_time (CPU time of this process)
+
+
 def timeit(fn, device, reps, warmup):
-    """Median wall time in ms (CUDA: events around each call)."""
+    """Median time in ms (CUDA: events around each call; CPU: CPU_CLOCK)."""
     for _ in range(warmup):
         fn()
     sync(device)
@@ -85,9 +88,9 @@ def timeit(fn, device, reps, warmup):
             end.synchronize()
             times.append(start.elapsed_time(end))
         else:
-            t0 = time.perf_counter()
+            t0 = CPU_CLOCK()
             fn()
-            times.append(1e3 * (time.perf_counter() - t0))
+            times.append(1e3 * (CPU_CLOCK() - t0))
     return statistics.median(times)
 
 
@@ -245,8 +248,13 @@ def main(argv=None):
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--no-reference", action="store_true", help="skip the pure-PyTorch timings")
     p.add_argument("--no-cpu", action="store_true", help="skip the CPU section")
+    p.add_argument("--cpu-threads", type=int, default=None, help="torch.set_num_threads for the CPU section")
+    p.add_argument("--cpu-timer", choices=["wall", "process"], default="wall",
+                   help="process: CPU time of the process (steadier on a shared machine; use with --cpu-threads 1)")
     p.add_argument("--json", default=None, help="write the rows and the setup here")
     a = p.parse_args(argv)
+    global CPU_CLOCK
+    CPU_CLOCK = time.process_time if a.cpu_timer == "process" else time.perf_counter
 
     _ext.available(required=True)
     rows = []
@@ -271,6 +279,9 @@ def main(argv=None):
     if not a.no_cpu and a.device in ("auto", "cpu"):
         W, H = parse_size(a.cpu_size)
         cpu = torch.device("cpu")
+        if a.cpu_threads:
+            torch.set_num_threads(a.cpu_threads)
+        meta.update(cpu_threads=torch.get_num_threads(), cpu_timer=a.cpu_timer)
         bench_conv(rows, cpu, torch.float32, a.pairs, a.channels, a.cout, H, W, a.cpu_reps, 1, with_ref)
         bench_update(rows, cpu, 1, a.sources, H, W, a.cpu_reps, 1, None, with_ref)
     print_table(rows)

@@ -63,9 +63,13 @@ __device__ __forceinline__ acc_t bilinear_read(const scalar_t* __restrict__ f, c
 
 template <typename scalar_t, typename acc_t, int TILE>
 __global__ void __launch_bounds__(kThreads)
-    forward_kernel(const scalar_t* __restrict__ src, const acc_t* __restrict__ hyp, const acc_t* __restrict__ cams,
-                   const acc_t* __restrict__ wpack, const scalar_t* __restrict__ bias, scalar_t* __restrict__ out,
-                   int C, int Hs, int Ws, int H, int W, int Cout, int K) {
+    forward_kernel(const scalar_t* __restrict__ src,    // [N, C, Hs, Ws]
+                   const acc_t* __restrict__ hyp,       // [N, H * W]
+                   const acc_t* __restrict__ cams,      // [N, 12]
+                   const acc_t* __restrict__ wpack,     // [tiles, K, C, TILE]
+                   const scalar_t* __restrict__ bias,   // [Cout] or nullptr
+                   scalar_t* __restrict__ out,          // [N, Cout, H, W]
+                   int C, int Hs, int Ws, int H, int W, int Cout, int K) {  // grid (pixel blocks, tiles, N)
   extern __shared__ __align__(16) unsigned char smem_raw[];
   acc_t* wsh = reinterpret_cast<acc_t*>(smem_raw);
   __shared__ acc_t cam[kCamStride];
@@ -156,10 +160,14 @@ __device__ __forceinline__ void warp_sum_many(acc_t (&v)[TILE], int lane, int& w
 
 template <typename scalar_t, typename acc_t, int TILE, bool NEED_SRC, bool NEED_W>
 __global__ void __launch_bounds__(kThreads)
-    backward_kernel(const scalar_t* __restrict__ grad_out, const scalar_t* __restrict__ src,
-                    const acc_t* __restrict__ hyp, const acc_t* __restrict__ cams, const acc_t* __restrict__ wpack,
-                    acc_t* __restrict__ grad_src, acc_t* __restrict__ gw_pack, int C, int Hs, int Ws, int H, int W,
-                    int Cout, int K) {
+    backward_kernel(const scalar_t* __restrict__ grad_out,  // [N, Cout, H, W]
+                    const scalar_t* __restrict__ src,       // [N, C, Hs, Ws]
+                    const acc_t* __restrict__ hyp,          // [N, H * W]
+                    const acc_t* __restrict__ cams,         // [N, 12]
+                    const acc_t* __restrict__ wpack,        // [tiles, K, C, TILE]
+                    acc_t* __restrict__ grad_src,           // [N, C, Hs, Ws] accumulated, or unused
+                    acc_t* __restrict__ gw_pack,            // [tiles, K, C, TILE] accumulated, or unused
+                    int C, int Hs, int Ws, int H, int W, int Cout, int K) {  // grid (persistent, tiles, N)
   extern __shared__ __align__(16) unsigned char smem_raw[];
   const int wcount = K * C * TILE;
   acc_t* wsh = reinterpret_cast<acc_t*>(smem_raw);                // [K][C][TILE] weights (NEED_SRC)

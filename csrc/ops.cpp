@@ -222,8 +222,8 @@ std::vector<at::Tensor> hypothesis_update(const at::Tensor& inv_depth, const at:
 
 namespace {
 void check_masks(const at::Tensor& masks, const char* op) {
-  TORCH_CHECK(is_supported_float(masks.scalar_type()), op, ": masks must be float32, float64, float16 or bfloat16, got ",
-              masks.scalar_type());
+  TORCH_CHECK(is_supported_float(masks.scalar_type()), op,
+              ": masks must be float32, float64, float16 or bfloat16, got ", masks.scalar_type());
 }
 }  // namespace
 

@@ -86,8 +86,11 @@ void test_adjoint_backward() {
   at::manual_seed(0);
   auto opts = at::TensorOptions().dtype(at::kDouble);
   const int N = 2, C = 3, Cout = 4, K = 25, H = 9, W = 11, Hs = 12, Ws = 10;
-  at::Tensor K_src = at::tensor({12.0, 0.0, 5.0, 0.0, 12.0, 6.0, 0.0, 0.0, 1.0}, opts).view({1, 3, 3}).repeat({N, 1, 1});
-  at::Tensor K_ref = at::tensor({10.0, 0.0, 5.5, 0.0, 10.0, 4.5, 0.0, 0.0, 1.0}, opts).view({1, 3, 3}).repeat({N, 1, 1});
+  auto K_of = [&](double f, double cx, double cy) {
+    return at::tensor({f, 0.0, cx, 0.0, f, cy, 0.0, 0.0, 1.0}, opts).view({1, 3, 3}).repeat({N, 1, 1});
+  };
+  at::Tensor K_src = K_of(12.0, 5.0, 6.0);
+  at::Tensor K_ref = K_of(10.0, 5.5, 4.5);
   // a small rotation about y and a baseline with a z component
   const double a = 0.1;
   at::Tensor R = at::tensor({std::cos(a), 0.0, std::sin(a), 0.0, 1.0, 0.0, -std::sin(a), 0.0, std::cos(a)}, opts)

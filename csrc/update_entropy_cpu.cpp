@@ -120,9 +120,9 @@ IBMVS_CPU_CLONES void entropy_backward_f32(const float* g, const float* m, float
   for (int64_t i = 0; i < n; ++i) {
     const float x = m[i];
     const float gi = g[i];  // loaded unconditionally: a conditional load blocks vectorisation
-    const bool inside = (x >= lo) & (x <= hi);  // & not &&: no branch
-    const float xs = inside ? x : 0.5f;  // keep the logarithms finite where the result is 0
-    const float d = cpu_math::log1p(-xs) - cpu_math::log(xs);
+    const float xc = std::min(std::max(x, lo), hi);
+    const bool inside = xc == x;  // false where the clamp is active and for NaN (torch.clamp's rule)
+    const float d = cpu_math::log1p(-xc) - cpu_math::log(xc);
     out[i] = inside ? gi * d : 0.0f;
   }
 }

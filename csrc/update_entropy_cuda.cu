@@ -22,9 +22,13 @@ constexpr int kThreads = 256;
 
 template <typename in_t, typename acc_t, bool MEAN, bool WRITE_S>
 __global__ void __launch_bounds__(kThreads)
-    update_kernel(const acc_t* __restrict__ h, const in_t* __restrict__ masks, const in_t* __restrict__ logits,
-                  const acc_t* __restrict__ step, acc_t* __restrict__ fused, acc_t* __restrict__ per_source, int S,
-                  int64_t HW) {
+    update_kernel(const acc_t* __restrict__ h,         // [B, HW]
+                  const in_t* __restrict__ masks,      // [B, S, HW]
+                  const in_t* __restrict__ logits,     // [B, S, HW] (unused for MEAN)
+                  const acc_t* __restrict__ step,      // [B]
+                  acc_t* __restrict__ fused,           // [B, HW]
+                  acc_t* __restrict__ per_source,      // [B, S, HW] (written if WRITE_S)
+                  int S, int64_t HW) {                 // grid (pixel blocks, B)
   const int b = blockIdx.y;
   const int64_t pix = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
   if (pix >= HW) return;
@@ -72,7 +76,9 @@ __global__ void __launch_bounds__(kThreads)
 
 template <typename scalar_t, typename acc_t>
 __global__ void __launch_bounds__(kThreads)
-    entropy_kernel(const scalar_t* __restrict__ m, scalar_t* __restrict__ out, acc_t eps, int64_t n) {
+    entropy_kernel(const scalar_t* __restrict__ m,  // [n]
+                   scalar_t* __restrict__ out,      // [n]
+                   acc_t eps, int64_t n) {
   for (int64_t i = int64_t(blockIdx.x) * blockDim.x + threadIdx.x; i < n; i += int64_t(gridDim.x) * blockDim.x) {
     out[i] = static_cast<scalar_t>(binary_entropy<acc_t>(static_cast<acc_t>(m[i]), eps));
   }
@@ -83,7 +89,8 @@ __global__ void __launch_bounds__(kThreads)
     entropy_backward_kernel(const scalar_t* __restrict__ g, const scalar_t* __restrict__ m,
                             scalar_t* __restrict__ out, acc_t eps, int64_t n) {
   for (int64_t i = int64_t(blockIdx.x) * blockDim.x + threadIdx.x; i < n; i += int64_t(gridDim.x) * blockDim.x) {
-    out[i] = static_cast<scalar_t>(static_cast<acc_t>(g[i]) * binary_entropy_grad<acc_t>(static_cast<acc_t>(m[i]), eps));
+    const acc_t d = binary_entropy_grad<acc_t>(static_cast<acc_t>(m[i]), eps);
+    out[i] = static_cast<scalar_t>(static_cast<acc_t>(g[i]) * d);
   }
 }
 

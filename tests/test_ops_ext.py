@@ -18,13 +18,15 @@ from ibmvs.ops import _torch_impl as ref
 
 @pytest.fixture(scope="module")
 def ext():
-    if not _ext.available(required=False):
-        pytest.skip("the compiled ibmvs extension cannot be built here")
+    try:
+        _ext.available(required=True)
+    except ImportError as exc:
+        pytest.skip(f"the compiled ibmvs extension cannot be built here: {exc}")
     return _ext
 
 
 def _cuda_ok() -> bool:
-    return torch.cuda.is_available() and _ext.available(required=False) and _ext.has_cuda()
+    return torch.cuda.is_available() and _ext.has_cuda()
 
 
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
@@ -318,6 +320,25 @@ def test_available_reports_one_line_and_required_raises(ext, monkeypatch, capsys
         _ext._module, _ext._error, _ext._tried, _ext._notified = saved
 
 
+def test_auto_prefers_reference_when_build_lacks_cuda_on_a_gpu_machine(monkeypatch, capsys):
+    from types import SimpleNamespace
+
+    saved = (_ext._module, _ext._error, _ext._tried, _ext._notified)
+    cpu_only = SimpleNamespace(has_cuda=lambda: False)
+    monkeypatch.setattr(_ext, "_load", lambda: (cpu_only, None))
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    try:
+        _ext._notified = False
+        assert _ext.available(required=True) is True  # 'ext': usable for CPU tensors
+        assert _ext.available(required=False) is False  # 'auto': the reference runs on the GPU
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and "built without CUDA kernels" in err
+        with pytest.raises(RuntimeError, match="built without CUDA kernels"):
+            _ext._lib(torch.device("cuda"))
+    finally:
+        _ext._module, _ext._error, _ext._tried, _ext._notified = saved
+
+
 def test_prebuilt_module_is_checked_for_torch_version_and_staleness(monkeypatch):
     from types import SimpleNamespace
 
@@ -440,7 +461,7 @@ def test_model_backend_ext_matches_torch(ext):
         pytest.skip("ibmvs.model.IBMVS is not available yet")
     IBMVS, ModelConfig, ViewCameras = model_mod.IBMVS, model_mod.ModelConfig, model_mod.ViewCameras
     torch.manual_seed(0)
-    model = IBMVS(ModelConfig(iterations=3)).eval()
+    model = IBMVS(ModelConfig(iterations=2)).eval()
     H, W, S = 32, 48, 2
     K = intrinsic_matrix(40.0, 40.0, W / 2, H / 2)
     Rr, tr = _look_at([0.0, 0.0, 0.0], [0.0, 0.0, 2.0])

@@ -444,7 +444,8 @@ class MVSNetDataset(ViewDataset):
 # ------------------------------------------------------------------------------------ COLMAP + GT
 def _gt_depth_path(gt_dir: Path, name: str) -> Path:
     stem = name.rsplit(".", 1)[0] if "." in Path(name).name else name
-    candidates = [gt_dir / f"{name}{ext}" for ext in (".pfm", ".npy")] + [gt_dir / f"{stem}{ext}" for ext in (".pfm", ".npy")]
+    bases = dict.fromkeys([name, stem, Path(name).stem])  # e.g. "a/0001.png", "a/0001", "0001"
+    candidates = [gt_dir / f"{b}{ext}" for b in bases for ext in (".pfm", ".npy")]
     for c in candidates:
         if c.is_file():
             return c

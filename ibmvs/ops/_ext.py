@@ -39,8 +39,8 @@ MAX_TAPS = 25
 _CSRC = Path(__file__).resolve().parents[2] / "csrc"
 _CPP_SOURCES = ("ops.cpp", "ext.cpp", "epipolar_conv_cpu.cpp", "update_entropy_cpu.cpp")
 _CUDA_SOURCES = ("epipolar_conv_cuda.cu", "update_entropy_cuda.cu")
-_HEADERS = ("epipolar_conv.h", "epipolar_geometry.h", "update_entropy.h")
-_CXX_FLAGS = ["-O3"]
+_HEADERS = ("cpu_math.h", "epipolar_conv.h", "epipolar_geometry.h", "update_entropy.h")
+_CXX_FLAGS = ["-O3", "-fno-trapping-math"]
 _CUDA_FLAGS = ["-O3", "--expt-relaxed-constexpr"]
 _FLOAT_DTYPES = (torch.float32, torch.float64, torch.float16, torch.bfloat16)
 
@@ -49,6 +49,7 @@ _module = None
 _error: str | None = None
 _tried = False
 _notified = False
+_cuda_error: str | None = None
 
 
 # ---------------------------------------------------------------------------------------------- loading
@@ -111,8 +112,13 @@ def _cache_dir(with_cuda: bool) -> Path:
     return base / f"ext-{digest.hexdigest()[:16]}"
 
 
-def _load_jit():
-    """``(module, None)`` or ``(None, reason)`` from a (cached) JIT build of ``csrc/``."""
+def _load_jit(with_cuda: bool | None = None, retry_cpu: bool = True):
+    """``(module, None)`` or ``(None, reason)`` from a (cached) JIT build of ``csrc/``.
+
+    ``with_cuda=None`` builds the CUDA kernels when :func:`_jit_wants_cuda`; a failed CUDA build
+    is retried without them if ``retry_cpu`` (the reason of the failure is kept in ``_cuda_error``).
+    """
+    global _cuda_error
     missing = [n for n in _CPP_SOURCES + _CUDA_SOURCES + _HEADERS if not (_CSRC / n).is_file()]
     if missing:
         return None, f"sources not found in {_CSRC} (missing {missing[0]})"
@@ -122,7 +128,8 @@ def _load_jit():
         return None, f"torch.utils.cpp_extension unavailable: {exc}"
     if not cpp_extension.is_ninja_available():
         return None, "ninja is not installed (pip install ninja), needed for the JIT build"
-    with_cuda = _jit_wants_cuda()
+    if with_cuda is None:
+        with_cuda = _jit_wants_cuda()
     build_dir = _cache_dir(with_cuda)
     name = f"ibmvs_ext_{build_dir.name[4:]}"
     sources = [str(_CSRC / n) for n in _CPP_SOURCES]
@@ -131,8 +138,8 @@ def _load_jit():
     defines = ["-DIBMVS_WITH_CUDA"] if with_cuda else []
     build_dir.mkdir(parents=True, exist_ok=True)
     if not any(build_dir.glob(f"{name}*.so")) and not any(build_dir.glob(f"{name}*.pyd")):
-        kind = "C++/CUDA" if with_cuda else "C++"
-        print(f"ibmvs: compiling the {kind} extension (first use, ~1 min) into {build_dir} ...",
+        kind, eta = ("C++/CUDA", "a few minutes") if with_cuda else ("C++", "~1 min")
+        print(f"ibmvs: compiling the {kind} extension (first use, {eta}) into {build_dir} ...",
               file=sys.stderr, flush=True)
     try:
         mod = cpp_extension.load(
@@ -147,7 +154,12 @@ def _load_jit():
         )
     except Exception as exc:
         first = next((ln.strip() for ln in str(exc).splitlines() if ln.strip()), type(exc).__name__)
-        return None, f"JIT build failed: {first[:200]} (IBMVS_JIT_VERBOSE=1 shows the compiler output)"
+        reason = f"JIT build failed: {first[:200]} (IBMVS_JIT_VERBOSE=1 shows the compiler output)"
+        if with_cuda:
+            _cuda_error = reason
+            if retry_cpu:
+                return _load_jit(with_cuda=False)
+        return None, reason
     return mod, None
 
 
@@ -160,7 +172,7 @@ def _load():
         _tried = True
         mod, reason = _load_prebuilt()
         if mod is not None and not mod.has_cuda() and _jit_wants_cuda() and not _env("IBMVS_NO_JIT"):
-            jit, _ = _load_jit()  # the prebuilt one is CPU-only but CUDA kernels can be built here
+            jit, _ = _load_jit(with_cuda=True, retry_cpu=False)  # the prebuilt one has no CUDA kernels
             mod = jit or mod
         if mod is None:
             if _env("IBMVS_NO_JIT"):
@@ -177,13 +189,19 @@ def available(required: bool = False) -> bool:
 
     Args:
         required: raise ``ImportError`` with the reason when it cannot be loaded (backend
-            ``'ext'``); otherwise return False and print a one-line notice once (``'auto'``).
+            ``'ext'``); otherwise return False and print a one-line notice once (``'auto'``),
+            also when a GPU is visible but the loaded build has no CUDA kernels.
     """
     global _notified
     mod, reason = _load()
     if mod is not None:
-        return True
-    if required:
+        if required or mod.has_cuda() or not torch.cuda.is_available():
+            return True
+        # 'auto' on a GPU machine with a CPU-only build: the reference's CUDA path beats failing
+        reason = "it was built without CUDA kernels and a GPU is visible"
+        if _cuda_error:
+            reason += f"; CUDA {_cuda_error}"
+    elif required:
         raise ImportError(f"ibmvs: compiled extension unavailable ({reason})")
     with _lock:
         if not _notified:
@@ -218,7 +236,8 @@ def _check_tensor(op: str, name: str, x, device: torch.device | None = None, flo
     if float_only and not x.is_floating_point():
         raise TypeError(f"{op}: {name} must be a floating-point tensor, got {x.dtype}")
     if device is not None and x.device != device:
-        raise ValueError(f"{op}: {name} is on {x.device} but src/first input is on {device}; move all inputs to one device")
+        raise ValueError(f"{op}: {name} is on {x.device} but src/first input is on {device}; "
+                         "move all inputs to one device")
 
 
 def _check_shape(op: str, name: str, x: torch.Tensor, shape: tuple, what: str) -> None:
@@ -333,7 +352,8 @@ def _check_update(inv_depth, masks, weights_logit, step, fusion) -> None:
             raise ValueError(f"{op}: weights_logit is required for fusion 'wnet'")
         _check_tensor(op, "weights_logit", weights_logit, dev)
         if weights_logit.dtype not in _FLOAT_DTYPES:
-            raise TypeError(f"{op}: weights_logit must be float32, float64, float16 or bfloat16, got {weights_logit.dtype}")
+            raise TypeError(f"{op}: weights_logit must be float32, float64, float16 or bfloat16, "
+                            f"got {weights_logit.dtype}")
         _check_shape(op, "weights_logit", weights_logit, tuple(masks.shape), "[B, S, H, W]")
     _check_tensor(op, "step", step, float_only=False)
     if step.numel() not in (1, B):
@@ -444,6 +464,6 @@ def sigmoid_entropy(logits: torch.Tensor, eps: float = ENTROPY_EPS):
 
 def reset_for_tests() -> None:
     """Forget the loaded module and the one-time notice (tests only)."""
-    global _module, _error, _tried, _notified
+    global _module, _error, _tried, _notified, _cuda_error
     with _lock:
-        _module, _error, _tried, _notified = None, None, False, False
+        _module, _error, _tried, _notified, _cuda_error = None, None, False, False, None

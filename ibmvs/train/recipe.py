@@ -42,15 +42,20 @@ class RecipeStage:
         return TrainConfig.for_stage(self.stage, **{**self.settings, **extra})
 
 
-#: The recipe of the shipped weights (about 15 minutes on one H100; see training.json for
-#: what a run actually took). Stage 1 and 2 use the paper's learning rate; the short budget
-#: replaces the paper's long constant-rate schedule by a cosine decay per stage.
+#: The recipe of the shipped weights, aimed at about 15 minutes on one H100: stage 1 about 6,
+#: stage 2 about 5, stage 3 about 3 minutes, plus validation. The step counts are estimates (no
+#: GPU timing was available when they were set): the progress bar's ETA of a first call shows the
+#: real rate; adjust ``max_steps`` before a stage starts (with the cosine schedule a started
+#: stage refuses to resume with another ``max_steps``).
+#: Batches of 4 (2 in stage 3, with S = 4) instead of the paper's 1 keep the GPU busy; the
+#: learning rates are the paper's scaled with the batch, and the short budget replaces the
+#: paper's long constant-rate schedule by a cosine decay per stage.
 DEFAULT_RECIPE = (
-    RecipeStage(1, dict(max_steps=3000, width=320, height=256, batch_size=4, lr=1e-4 * 4, lr_schedule="cosine",
-                        grad_clip=1.0, seed=1, checkpoint_every=250, log_every=25, val_scenes=4)),
-    RecipeStage(2, dict(max_steps=900, width=320, height=256, batch_size=4, lr=1e-4 * 2, lr_schedule="cosine",
+    RecipeStage(1, dict(max_steps=1800, width=320, height=256, batch_size=4, lr=4e-4, lr_schedule="cosine",
+                        grad_clip=1.0, seed=1, checkpoint_every=200, log_every=25, val_scenes=4)),
+    RecipeStage(2, dict(max_steps=800, width=320, height=256, batch_size=4, lr=2e-4, lr_schedule="cosine",
                         grad_clip=1.0, seed=2, checkpoint_every=100, log_every=25, val_scenes=4)),
-    RecipeStage(3, dict(max_steps=900, width=320, height=256, batch_size=2, lr=1e-5 * 5, lr_schedule="cosine",
+    RecipeStage(3, dict(max_steps=500, width=320, height=256, batch_size=2, lr=5e-5, lr_schedule="cosine",
                         grad_clip=1.0, seed=3, checkpoint_every=100, log_every=25, val_scenes=4)),
 )
 

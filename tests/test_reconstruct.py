@@ -1,0 +1,293 @@
+"""``ibmvs reconstruct`` end to end (CPU-sized): quality, real data, bad input, resume, outputs."""
+from __future__ import annotations
+
+import json
+import shutil
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from ibmvs.data.synthetic import SynthConfig, generate_scene, write_colmap_scene
+from ibmvs.eval.cloud import evaluate_cloud
+from ibmvs.io import read_dense_map, read_model, read_point_cloud, read_vis, write_model
+from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, ModelConfig, save_checkpoint
+from ibmvs_cli.main import cli
+
+TINY = ["--max-size", "96", "--iters", "4", "--num-src", "2", "--device", "cpu", "--no-previews"]
+
+
+@pytest.fixture(scope="module")
+def tiny_scene(tmp_path_factory) -> Path:
+    """A 5-view synthetic object scene at 96x72 in COLMAP layout, with GT."""
+    root = tmp_path_factory.mktemp("scene")
+    scene = generate_scene(SynthConfig(kind="object", num_views=5, width=96, height=72, seed=424242))
+    write_colmap_scene(scene, root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def random_weights(tmp_path_factory) -> Path:
+    """An untrained, seeded network (small, so that plumbing tests are quick)."""
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("weights") / "random.pt"
+    save_checkpoint(path, IBMVS(ModelConfig(features=(8, 4, 2))))
+    return path
+
+
+def run_cli(args):
+    """``(exit code, everything printed)``; the JSON summary of ``--json`` is the last stdout line."""
+    result = CliRunner().invoke(cli, args, catch_exceptions=False)
+    return result.exit_code, result.output
+
+
+def reconstruct_args(scene: Path, out: Path, weights: Path | None, *extra):
+    args = ["reconstruct", "--images", str(scene / "images"), "--sparse", str(scene / "sparse" / "0"),
+            "--out", str(out), *TINY, *extra]
+    return args + (["--weights", str(weights)] if weights else [])
+
+
+# --------------------------------------------------------------------------- quality
+def fscore(cloud: Path, scene: Path, rel_tol: float) -> float:
+    gt = read_point_cloud(scene / "gt" / "points.ply")["xyz"].astype(np.float64)
+    depths = np.concatenate([np.load(p).ravel() for p in sorted((scene / "gt" / "depth").glob("*.npy"))])
+    tol = rel_tol * float(np.median(depths[depths > 0]))
+    recon = read_point_cloud(cloud)["xyz"].astype(np.float64)
+    return evaluate_cloud(recon, gt, [tol])["per_tolerance"][0]["f1"]
+
+
+def test_shipped_weights_reconstruct_better_than_untrained(tiny_scene, tmp_path):
+    """F-score at 2 % of the median depth: the shipped network must clearly beat an untrained one."""
+    assert DEFAULT_WEIGHTS.is_file(), "the package must ship trained default weights"
+    torch.manual_seed(0)
+    untrained = tmp_path / "untrained.pt"
+    save_checkpoint(untrained, IBMVS())
+    code, out = run_cli(reconstruct_args(tiny_scene, tmp_path / "trained.ply", None, "--preset", "dtu"))
+    assert code == 0, out
+    code, out = run_cli(reconstruct_args(tiny_scene, tmp_path / "untrained.ply", untrained, "--preset", "dtu"))
+    assert code == 0, out
+    f_trained = fscore(tmp_path / "trained.ply", tiny_scene, 0.02)
+    f_untrained = fscore(tmp_path / "untrained.ply", tiny_scene, 0.02)
+    assert f_trained >= F_SCORE_THRESHOLD, (f_trained, f_untrained)
+    assert f_untrained < F_SCORE_THRESHOLD, (f_trained, f_untrained)
+
+
+#: Set from measurements of the shipped weights on this tiny scene (see benchmarks/README.md).
+F_SCORE_THRESHOLD = 0.25
+
+
+# --------------------------------------------------------------------------- outputs
+def test_outputs_follow_colmap_dense_layout(tiny_scene, random_weights, tmp_path):
+    out = tmp_path / "cloud.ply"
+    code, log = run_cli(reconstruct_args(tiny_scene, out, random_weights, "--min-views", "1", "--reproj-error", "2",
+                                         "--depth-error", "0.05"))
+    assert code == 0, log
+    ws = tmp_path / "cloud_workspace"
+    model = read_model(ws / "sparse")
+    names = sorted(im.name for im in model.images.values())
+    assert names == sorted(p.name for p in (tiny_scene / "images").iterdir())
+    for cam in model.cameras.values():
+        assert cam.model == "PINHOLE" and max(cam.width, cam.height) <= 96
+    for img in model.images.values():
+        cam = model.cameras[img.camera_id]
+        for kind in ("photometric", "geometric"):
+            d = read_dense_map(ws / "stereo" / "depth_maps" / f"{img.name}.{kind}.bin")
+            n = read_dense_map(ws / "stereo" / "normal_maps" / f"{img.name}.{kind}.bin")
+            assert d.shape == (cam.height, cam.width) and n.shape == (cam.height, cam.width, 3)
+        raw = read_dense_map(ws / "stereo" / "depth_maps" / f"{img.name}.photometric.bin")
+        geo = read_dense_map(ws / "stereo" / "depth_maps" / f"{img.name}.geometric.bin")
+        assert (raw > 0).all()  # IB-MVS gives a depth everywhere
+        kept = geo > 0
+        assert np.allclose(geo[kept], raw[kept], rtol=0.06)  # fused depth averages agreeing views
+        conf = read_dense_map(ws / "stereo" / "confidence_maps" / f"{img.name}.bin")
+        assert conf.shape == raw.shape and (conf >= 0).all() and (conf <= 1 + 1e-6).all()
+    assert (ws / "stereo" / "fusion.cfg").read_text().split() == [im.name for im in model.images.values()]
+    cfg_lines = (ws / "stereo" / "patch-match.cfg").read_text().splitlines()
+    assert len(cfg_lines) == 2 * len(model.images)
+    cloud = read_point_cloud(out)
+    vis = read_vis(out.with_name(out.name + ".vis"))
+    assert len(vis) == len(cloud["xyz"]) > 0
+    assert all(len(v) >= 2 and v.max() < len(model.images) for v in vis)  # reference + >= 1 agreeing view
+    summary = json.loads((ws / "ibmvs_summary.json").read_text())
+    assert summary["points"] == len(cloud["xyz"]) and summary["views"] == len(model.images)
+    assert set(summary["times_s"]) >= {"load", "prepare", "depth", "fusion", "total"}
+
+
+def test_dense_maps_read_back_by_pycolmap(tiny_scene, random_weights, tmp_path):
+    pycolmap = pytest.importorskip("pycolmap")
+    code, log = run_cli(reconstruct_args(tiny_scene, tmp_path / "c.ply", random_weights))
+    assert code == 0, log
+    for path in sorted((tmp_path / "c_workspace" / "stereo" / "depth_maps").glob("*.bin")):
+        dm = pycolmap.DepthMap()
+        dm.read(str(path))
+        np.testing.assert_array_equal(dm.to_array(), read_dense_map(path))
+    rec = pycolmap.Reconstruction(str(tmp_path / "c_workspace" / "sparse"))
+    assert rec.num_images() == 5
+
+
+# --------------------------------------------------------------------------- resume
+def test_resume_after_interruption_gives_the_same_cloud(tiny_scene, random_weights, tmp_path):
+    out = tmp_path / "cloud.ply"
+    args = reconstruct_args(tiny_scene, out, random_weights, "--min-views", "1", "--reproj-error", "2")
+    assert run_cli(args)[0] == 0
+    reference = out.read_bytes()
+    ws = tmp_path / "cloud_workspace"
+    # simulate an interruption after two views: the rest of the per-view results and the cloud are gone
+    states = sorted((ws / "stereo" / "ibmvs_state").glob("*.json"))
+    for s in states[2:]:
+        s.unlink()
+    out.unlink()
+    result = CliRunner().invoke(cli, args + ["--resume", "--json"], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert summary["views_resumed"] == 2 and summary["views_computed"] == len(states) - 2
+    assert out.read_bytes() == reference
+
+
+# --------------------------------------------------------------------------- bad input
+def copy_scene(scene: Path, dst: Path) -> Path:
+    shutil.copytree(scene, dst)
+    return dst
+
+
+def bad_input_cases(scene: Path, tmp: Path):
+    """(name, args or None, mutate(scene_copy)) for every bad input the issue lists."""
+
+    def truncate_cameras(s):
+        p = s / "sparse" / "0" / "cameras.bin"
+        p.write_bytes(p.read_bytes()[:20])
+
+    def garbage_images(s):
+        (s / "sparse" / "0" / "images.bin").write_bytes(b"\x05" + b"\xff" * 40)
+
+    def remove_image(s):
+        next((s / "images").iterdir()).unlink()
+
+    def resize_image(s):
+        from PIL import Image
+
+        p = next((s / "images").iterdir())
+        Image.new("RGB", (50, 40)).save(p)
+
+    def fisheye(s):
+        m = read_model(s / "sparse" / "0")
+        for c in m.cameras.values():
+            c.model, c.params = "OPENCV_FISHEYE", np.array([50.0, 50.0, 48.0, 36.0, 0.1, 0.0, 0.0, 0.0])
+        write_model(m, s / "sparse" / "0")
+
+    def escaping_name(s):
+        m = read_model(s / "sparse" / "0")
+        img = next(iter(m.images.values()))
+        shutil.copy(s / "images" / img.name, s / "outside.png")
+        img.name = "../outside.png"
+        write_model(m, s / "sparse" / "0")
+
+    def no_points(s):
+        m = read_model(s / "sparse" / "0")
+        m.points3D = {}
+        for img in m.images.values():
+            img.point3D_ids = np.full(len(img.point3D_ids), -1, np.int64)
+        write_model(m, s / "sparse" / "0")
+
+    return [
+        ("missing sparse folder", lambda s: shutil.rmtree(s / "sparse"), "sparse"),
+        ("truncated cameras.bin", truncate_cameras, "cameras.bin"),
+        ("corrupted images.bin", garbage_images, "images.bin"),
+        ("missing image", remove_image, ".png"),
+        ("image of the wrong size", resize_image, "50x40"),
+        ("unsupported camera model", fisheye, "OPENCV_FISHEYE"),
+        ("image name escaping the folder", escaping_name, "outside.png"),
+        ("no points and no --depth-range", no_points, "--depth-range"),
+    ]
+
+
+@pytest.mark.parametrize("case", range(8))
+def test_bad_input_is_one_line_error_before_any_output(tiny_scene, random_weights, tmp_path, case):
+    name, mutate, needle = bad_input_cases(tiny_scene, tmp_path)[case]
+    scene = copy_scene(tiny_scene, tmp_path / "scene")
+    mutate(scene)
+    out = tmp_path / "result" / "cloud.ply"
+    proc = subprocess.run([sys.executable, "-m", "ibmvs_cli", *reconstruct_args(scene, out, random_weights)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2, (name, proc.stderr)
+    lines = [l for l in proc.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:") and needle in lines[0], (name, proc.stderr)
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "result").exists(), f"{name}: output written before the error"
+
+
+def test_unwritable_output_is_refused(tiny_scene, random_weights, tmp_path):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    code, log = run_cli(reconstruct_args(tiny_scene, blocker / "cloud.ply", random_weights))
+    assert code == 2 and "cannot write" in log
+    code, log = run_cli(reconstruct_args(tiny_scene, tmp_path, random_weights))  # a folder, not a file
+    assert code == 2 and "is a folder" in log
+
+
+def test_grey_rgba_and_16bit_images_are_ordinary_input(tiny_scene, random_weights, tmp_path):
+    from PIL import Image
+
+    scene = copy_scene(tiny_scene, tmp_path / "scene")
+    paths = sorted((scene / "images").iterdir())
+    rgb = [np.asarray(Image.open(p).convert("RGB")) for p in paths]
+    Image.fromarray(rgb[0]).convert("L").save(paths[0])  # grey PNG
+    Image.fromarray(rgb[1]).convert("RGBA").save(paths[1])  # RGBA
+    Image.fromarray((rgb[2][..., 0].astype(np.uint16) * 257)).save(paths[2])  # 16-bit grey
+    code, log = run_cli(reconstruct_args(scene, tmp_path / "c.ply", random_weights))
+    assert code == 0, log
+
+
+# --------------------------------------------------------------------------- real data
+def test_lund_door_real_model_with_distortion(shared_data, tmp_path):
+    """Real COLMAP text model, SIMPLE_RADIAL camera, at a reduced resolution."""
+    src = shared_data / "lund_door"
+    out = tmp_path / "door.ply"
+    code, log = run_cli(["reconstruct", "--images", str(src / "images"), "--sparse", str(src / "colmap_ground_truth"),
+                         "--out", str(out), "--max-size", "128", "--iters", "6", "--num-src", "3", "--device", "cpu",
+                         "--no-previews", "--preset", "eth3d_high"])
+    assert code == 0, log
+    cloud = read_point_cloud(out)["xyz"].astype(np.float64)
+    assert len(cloud) > 500
+    sparse = read_model(src / "colmap_ground_truth")
+    pts = np.array([p.xyz for p in sparse.points3D.values()])
+    from scipy.spatial import cKDTree
+
+    dist, _ = cKDTree(cloud).query(pts)
+    extent = np.linalg.norm(np.percentile(pts, 95, axis=0) - np.percentile(pts, 5, axis=0))
+    assert np.median(dist) < 0.02 * extent, (np.median(dist), extent)
+    ws = tmp_path / "door_workspace"
+    model = read_model(ws / "sparse")
+    assert all(c.model == "PINHOLE" for c in model.cameras.values())
+    pycolmap = pytest.importorskip("pycolmap")
+    assert pycolmap.Reconstruction(str(ws / "sparse")).num_images() == 12
+
+
+@pytest.mark.slow
+def test_middlebury_temple_ring_at_640x480(shared_data, tmp_path):
+    """Four views of the temple ring, converted to COLMAP, depth range from the bounding box."""
+    from ibmvs.data.middlebury import middlebury_to_colmap
+
+    info = middlebury_to_colmap(shared_data / "middlebury" / "templeSparseRing", tmp_path / "temple")
+    model = read_model(tmp_path / "temple" / "sparse" / "0")
+    keep = sorted(model.images)[:4]
+    model.images = {k: model.images[k] for k in keep}
+    write_model(model, tmp_path / "temple" / "sparse" / "0")
+    lo, hi = json.loads((tmp_path / "temple" / "depth_ranges.json").read_text())["union"]
+    out = tmp_path / "temple.ply"
+    code, log = run_cli(["reconstruct", "--images", str(tmp_path / "temple" / "images"),
+                         "--sparse", str(tmp_path / "temple" / "sparse" / "0"), "--out", str(out),
+                         "--depth-range", f"{lo},{hi}", "--max-size", "640", "--iters", "6", "--num-src", "2",
+                         "--device", "cpu", "--no-previews", "--preset", "eth3d_high"])
+    assert code == 0, log
+    xyz = read_point_cloud(out)["xyz"]
+    assert len(xyz) > 1000
+    bmin, bmax = np.array([-0.073568, 0.021728, -0.012445]), np.array([0.028855, 0.181892, 0.062736])
+    pad = 0.1 * (bmax - bmin)
+    inside = np.all((xyz > bmin - pad) & (xyz < bmax + pad), axis=1)
+    assert inside.mean() > 0.5, inside.mean()

@@ -38,7 +38,8 @@ class LazyGroup(click.Group):
         except IbmvsError as exc:
             if (ctx.obj or {}).get("debug"):
                 raise
-            click.echo(f"error: {exc}", err=True)
+            if not getattr(exc, "quiet", False):  # other ranks of a distributed run leave it to rank 0
+                click.echo(f"error: {exc}", err=True)
             ctx.exit(2)
 
     def get_command(self, ctx, name):
@@ -72,7 +73,8 @@ def main(argv=None):
     except IbmvsError as exc:
         if debug:
             raise
-        click.echo(f"error: {exc}", err=True)
+        if not getattr(exc, "quiet", False):
+            click.echo(f"error: {exc}", err=True)
         sys.exit(2)
     except KeyboardInterrupt:
         click.echo("interrupted", err=True)

@@ -46,7 +46,7 @@ def command(images, sparse, out, workspace, max_size, num_src, iters, depth_rang
         rel_depth_error=depth_error, min_confidence=min_confidence, resume=resume, previews=not no_previews,
     )
     summary = reconstruct(cfg)
-    if as_json:
+    if as_json and "rank" not in summary:  # under torchrun: rank 0 only (the others return their share)
         import json
 
         click.echo(json.dumps(summary, default=str))

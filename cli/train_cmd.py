@@ -14,6 +14,7 @@ from pathlib import Path
 import click
 from click.core import ParameterSource
 
+from ibmvs import distributed
 from ibmvs.errors import InputError
 from ibmvs.train.config import TrainConfig
 from ibmvs.train.loop import CONFIG, Trainer
@@ -104,9 +105,12 @@ def resolve_config(ctx: click.Context, params: dict) -> TrainConfig:
 def command(ctx, **params):
     """Train one stage of IB-MVS (synthetic scenes by default) with checkpoints and validation."""
     cfg = resolve_config(ctx, params)
-    trainer = Trainer(cfg, params["out"], resume=params["resume"], progress=not params["no_progress"],
-                      log=lambda msg: click.echo(msg, err=True))
-    result = trainer.run()
+    with distributed.session(cfg.device) as dist:  # under torchrun: DDP over the ranks, rank 0 writes
+        trainer = Trainer(cfg, params["out"], resume=params["resume"], progress=not params["no_progress"],
+                          log=lambda msg: click.echo(msg, err=True))
+        result = trainer.run()
+    if not dist.is_main:
+        return
     click.echo(f"stage {cfg.stage}: {result['status']} at step {result['step']}/{cfg.max_steps}")
     if result["validation"]:
         click.echo(f"validation: {format_validation(result['validation'])}")

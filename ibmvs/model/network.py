@@ -139,7 +139,8 @@ class IBMVS(nn.Module):
         H, W = ref.levels[-1].shape[-2:]
         K_ref = cams.K_ref.float().repeat_interleave(S, 0)
         K_src, R, t = (x.float().flatten(0, 1) for x in (cams.K_src, cams.R, cams.t))
-        grid_cams = [EpipolarCameras.at_scale(K_ref, K_src, R, t, 0.5**e) for e in range(NUM_LEVELS + 2)]
+        with torch.autocast(K_ref.device.type, enabled=False):  # cameras stay float32 under autocast
+            grid_cams = [EpipolarCameras.at_scale(K_ref, K_src, R, t, 0.5**e) for e in range(NUM_LEVELS + 2)]
         ref_terms, src_pyramids = [], []
         for l, dnet in enumerate(self.dnets):
             terms = dnet.reference_terms(downscale_pyramid(ref.levels[l]))

@@ -49,7 +49,7 @@ def epipolar_deform_conv(
     N, C, Hs, Ws = src_feat.shape
     _, _, H, W = inv_depth.shape
     taps = weight.shape[-1]
-    with torch.no_grad():
+    with torch.no_grad(), torch.autocast(src_feat.device.type, enabled=False):  # geometry in full precision
         geo_dtype = torch.float32 if inv_depth.dtype in (torch.float16, torch.bfloat16) else inv_depth.dtype
         points, in_front = epipolar_sample_points(
             inv_depth.detach().to(geo_dtype), K_ref_inv.to(geo_dtype), K_src.to(geo_dtype),

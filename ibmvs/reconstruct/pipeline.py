@@ -12,7 +12,7 @@ import click
 import numpy as np
 import torch
 
-from ibmvs import __version__, ops
+from ibmvs import __version__, distributed, ops
 from ibmvs.errors import InputError
 from ibmvs.fusion import FusionConfig, fuse_point_cloud, normals_from_depth
 from ibmvs.io.atomic import atomic_write_text
@@ -94,80 +94,122 @@ def reconstruct(cfg: ReconstructConfig, log=None, progress: bool = True) -> dict
     """Run the whole pipeline; returns the summary that is also written as JSON.
 
     Every check on the input happens before any output is written.
+
+    Under ``torchrun`` (see :mod:`ibmvs.distributed`) every rank checks the input, rank 0 writes
+    the workspace's scene files, the views still to do are shared among the ranks (each on its
+    own device), and rank 0 fuses the cloud and writes the summary; the other ranks return
+    ``{"rank": k, "views_computed": n, "per_view_s": {...}}`` once every depth map is written.
     """
     log = log or (lambda msg: click.echo(msg, err=True))
     cfg.validate()
+    with distributed.session(cfg.device) as dctx:
+        return _reconstruct(cfg, dctx, log if dctx.is_main else (lambda msg: None), progress and dctx.is_main)
+
+
+def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, progress: bool) -> dict:
     t_start = time.perf_counter()
     times: dict[str, float] = {}
 
-    # 1. validate everything before doing any work --------------------------------------------
-    device = resolve_device(cfg.device)
-    check_writable(cfg.out, cfg.workspace)
-    if not cfg.images.is_dir():
-        raise InputError(f"--images {cfg.images}: image folder not found")
-    scene = Scene.load(cfg.sparse, cfg.images, check_images=True, strict=True)
-    if len(scene.views) < 2:
-        raise InputError(f"{cfg.sparse}: needs at least 2 registered images, found {len(scene.views)}")
-    if len(scene.points) == 0 and cfg.depth_range is None:
-        raise InputError(f"{cfg.sparse}: the model has no 3D points; give --depth-range MIN,MAX")
-    plan = plan_views(scene, ViewSelectionConfig(num_src=cfg.num_src), depth_range=cfg.depth_range)
-    for w in plan.depth.warnings:
-        log(f"warning: {w}")
-    no_src = [scene.views[i].name for i, s in enumerate(plan.sources) if not s]
-    if no_src:
-        raise InputError(f"view {no_src[0]} shares no sparse points with any other view "
-                         f"({len(no_src)} such view(s)); cannot pick source views")
-    weights = cfg.weights or DEFAULT_WEIGHTS
-    model = load_model(weights, device)
-    ops.set_backend(cfg.backend)
-    fusion_cfg = FusionConfig.preset(cfg.preset, min_consistent_views=cfg.min_consistent_views,
-                                     reproj_error=cfg.reproj_error, rel_depth_error=cfg.rel_depth_error,
-                                     confidence_threshold=cfg.min_confidence)
+    # 1. validate everything before doing any work (on every rank) ----------------------------
+    with dctx.guard("input validation"):
+        device = dctx.device if dctx.distributed else resolve_device(cfg.device)
+        check_writable(cfg.out, cfg.workspace)
+        if not cfg.images.is_dir():
+            raise InputError(f"--images {cfg.images}: image folder not found")
+        scene = Scene.load(cfg.sparse, cfg.images, check_images=True, strict=True)
+        if len(scene.views) < 2:
+            raise InputError(f"{cfg.sparse}: needs at least 2 registered images, found {len(scene.views)}")
+        if len(scene.points) == 0 and cfg.depth_range is None:
+            raise InputError(f"{cfg.sparse}: the model has no 3D points; give --depth-range MIN,MAX")
+        plan = plan_views(scene, ViewSelectionConfig(num_src=cfg.num_src), depth_range=cfg.depth_range)
+        for w in plan.depth.warnings:
+            log(f"warning: {w}")
+        no_src = [scene.views[i].name for i, s in enumerate(plan.sources) if not s]
+        if no_src:
+            raise InputError(f"view {no_src[0]} shares no sparse points with any other view "
+                             f"({len(no_src)} such view(s)); cannot pick source views")
+        weights = cfg.weights or DEFAULT_WEIGHTS
+        model = load_model(weights, device)
+        ops.set_backend(cfg.backend)
+        fusion_cfg = FusionConfig.preset(cfg.preset, min_consistent_views=cfg.min_consistent_views,
+                                         reproj_error=cfg.reproj_error, rel_depth_error=cfg.rel_depth_error,
+                                         confidence_threshold=cfg.min_confidence)
     times["load"] = time.perf_counter() - t_start
 
     # 2. working views: undistortion (cached), resolution, memory ---------------------------
     t0 = time.perf_counter()
     ws = Workspace(cfg.workspace)
-    ws.root.mkdir(parents=True, exist_ok=True)
     max_size = cfg.max_size if cfg.max_size is not None else DEFAULT_MAX_SIZE[device.type]
-    views = make_work_views(scene, ws.root, max_size)
-    views = _fit_memory(views, cfg, device, log)
+    record = ws.root / "stereo" / "ibmvs_state" / f"rank{dctx.rank}.error"  # a failed rank's traceback
+    with dctx.guard("preparing the working views", record):  # rank 0 fills the undistortion cache ...
+        if dctx.is_main:
+            ws.root.mkdir(parents=True, exist_ok=True)
+            views = make_work_views(scene, ws.root, max_size)
+    with dctx.guard("preparing the working views", record):  # ... that the other ranks then reuse
+        if not dctx.is_main:
+            views = make_work_views(scene, ws.root, max_size)
+        views = _fit_memory(views, cfg, device, log)
+    # every rank uses the same views: those of the rank that needed the lowest resolution
+    side = max(max(v.size) for v in views)
+    views = min(dctx.gather(views), key=lambda vs: max(max(v.size) for v in vs))
+    if max(max(v.size) for v in views) < side:
+        log(f"warning: another rank has less free memory; every rank uses a longest side of "
+            f"{max(max(v.size) for v in views)}")
     estimator = DepthEstimator(model, views, device, cfg.dtype, cfg.feature_cache)
-    ws.write_images(views, estimator.image)
-    ws.write_sparse(scene, views)
-    ws.write_cfgs(views, plan.sources)
-    atomic_write_text(ws.root / "ibmvs_config.json", json.dumps(
-        {"ibmvs_version": __version__, "config": cfg.to_dict(), "max_size": max_size, "device": str(device),
-         "backend": ops.resolved_backend(cfg.backend), "fusion": fusion_cfg.__dict__, "weights": str(weights)},
-        indent=1, default=str))
+    with dctx.guard("writing the workspace", record):
+        if dctx.is_main:
+            for stale in (ws.root / "stereo" / "ibmvs_state").glob("rank*.error"):  # of an earlier failed run
+                stale.unlink()
+            ws.write_images(views, estimator.image)
+            ws.write_sparse(scene, views)
+            ws.write_cfgs(views, plan.sources)
+            atomic_write_text(ws.root / "ibmvs_config.json", json.dumps(
+                {"ibmvs_version": __version__, "config": cfg.to_dict(), "max_size": max_size, "device": str(device),
+                 "world_size": dctx.world_size, "backend": ops.resolved_backend(cfg.backend),
+                 "fusion": fusion_cfg.__dict__, "weights": str(weights)}, indent=1, default=str))
     times["prepare"] = time.perf_counter() - t0
+    ranks = f", {dctx.world_size} ranks ({dctx.backend})" if dctx.distributed else ""
     log(f"ibmvs: {len(views)} views at up to {max(v.size[0] for v in views)}x{max(v.size[1] for v in views)}, "
-        f"S={cfg.num_src}, T={cfg.iters}, device {device}, {cfg.dtype}, ops backend {ops.resolved_backend(cfg.backend)}")
+        f"S={cfg.num_src}, T={cfg.iters}, device {device}{ranks}, {cfg.dtype}, "
+        f"ops backend {ops.resolved_backend(cfg.backend)}")
 
-    # 3. depth per view ---------------------------------------------------------------------
+    # 3. depth per view (the views still to do, in contiguous blocks over the ranks) ----------
     t0 = time.perf_counter()
     weights_id = _file_digest(Path(weights))
-    per_view_seconds, skipped = {}, 0
-    bar = click.progressbar(range(len(views)), label="depth maps", show_eta=True, show_pos=True, file=sys.stderr) \
+    d_ranges = [tuple(float(x) for x in plan.depth.ranges[i]) for i in range(len(views))]
+    keys = [{"weights": weights_id, "iters": cfg.iters, "sources": [views[s].name for s in plan.sources[i]],
+             "depth_range": list(d_ranges[i]), "size": list(v.size), "dtype": cfg.dtype,
+             "K": np.round(v.K, 9).tolist()} for i, v in enumerate(views)]
+    done = [i for i in dctx.shard(range(len(views))) if cfg.resume and ws.view_done(views[i].name, keys[i])]
+    done = set().union(*dctx.gather(done))
+    todo = [i for i in range(len(views)) if i not in done]
+    mine, skipped, per_view_seconds = dctx.shard(todo), len(done), {}
+    bar = click.progressbar(length=len(views), label="depth maps", show_eta=True, show_pos=True, file=sys.stderr) \
         if progress else None
-    with (bar if bar is not None else _null()) as it:
-        for i in (it if bar is not None else range(len(views))):
-            v = views[i]
-            src = plan.sources[i]
-            d_range = tuple(float(x) for x in plan.depth.ranges[i])
-            key = {"weights": weights_id, "iters": cfg.iters, "sources": [views[s].name for s in src],
-                   "depth_range": list(d_range), "size": list(v.size), "dtype": cfg.dtype,
-                   "K": np.round(v.K, 9).tolist()}
-            if cfg.resume and ws.view_done(v.name, key):
-                skipped += 1
-                continue
-            tv = time.perf_counter()
-            depth, conf = estimator.estimate(i, src, d_range, cfg.iters)
-            normals = normals_from_depth(torch.from_numpy(depth), torch.tensor(v.K, dtype=torch.float32)).numpy()
-            seconds = time.perf_counter() - tv
-            ws.write_view(v.name, key, depth, conf, normals, seconds)
-            per_view_seconds[v.name] = seconds
+    with (bar if bar is not None else _null()):
+        if bar is not None:
+            bar.update(skipped)
+        for r in range(-(-len(todo) // dctx.world_size)):  # rounds: every rank takes part in each one
+            i = mine[r] if r < len(mine) else None
+            with dctx.guard(f"view {views[i].name}" if i is not None else "no view (waiting)", record,
+                            hint="the finished views are kept: rerun with --resume to compute the others"):
+                if i is not None:
+                    v = views[i]
+                    distributed.inject_fault(v.name)
+                    tv = time.perf_counter()
+                    depth, conf = estimator.estimate(i, plan.sources[i], d_ranges[i], cfg.iters)
+                    normals = normals_from_depth(torch.from_numpy(depth), torch.tensor(v.K, dtype=torch.float32)).numpy()
+                    seconds = time.perf_counter() - tv
+                    ws.write_view(v.name, keys[i], depth, conf, normals, seconds)
+                    per_view_seconds[v.name] = seconds
+            if bar is not None:
+                bar.update(min(dctx.world_size, len(todo) - r * dctx.world_size))
+    per_rank = dctx.gather(per_view_seconds)  # also the barrier: every depth map is written now
     times["depth"] = time.perf_counter() - t0
+    if not dctx.is_main:
+        return {"rank": dctx.rank, "views_computed": len(per_view_seconds), "per_view_s": per_view_seconds,
+                "workspace": str(ws.root), "device": str(device)}
+    per_view_seconds = {k: s for d in per_rank for k, s in d.items()}
 
     # 4. fusion -------------------------------------------------------------------------------
     t0 = time.perf_counter()
@@ -210,6 +252,7 @@ def reconstruct(cfg: ReconstructConfig, log=None, progress: bool = True) -> dict
         "points": len(cloud), "cloud": str(cfg.out), "workspace": str(ws.root),
         "size": [W, H], "device": str(device), "dtype": cfg.dtype, "backend": ops.resolved_backend(cfg.backend),
         "times_s": times, "per_view_s": per_view_seconds,
+        "ranks": {"world_size": dctx.world_size, "backend": dctx.backend, "views_per_rank": [len(d) for d in per_rank]},
         "fusion": {"config": fusion_cfg.__dict__, "diagnostics": diag.to_dict(), "explanation": diag.explain(fusion_cfg)},
     }
     atomic_write_text(ws.root / "ibmvs_summary.json", json.dumps(summary, indent=1, default=str))

@@ -11,6 +11,12 @@ draws of :func:`step_generator` ``(seed, k)``; model, optimizer and RNG states a
 ``last.pt``. A resumed run therefore continues the same data stream from the same step and, on
 the CPU, ends with exactly the parameters of an uninterrupted run.
 
+Distributed (``torchrun``, see :mod:`ibmvs.distributed`): ``Trainer.module`` is wrapped in
+``DistributedDataParallel``; rank ``k`` of ``N`` takes the ``k``-th contiguous slice of each
+step's global batch (``batch_size / N`` samples), so that ``N`` ranks compute the step of one
+process with the whole batch (gradients and logged numbers are averaged over the ranks). Only
+rank 0 writes files and logs; every rank reads ``last.pt`` on resume.
+
 Run folder: ``config.json`` (the resolved :class:`TrainConfig`), ``metrics.jsonl`` (one JSON
 object per line: ``{"type": "train", "step", "loss", "levels", "lr", "time", ...}`` and
 ``{"type": "val", "step", "<kind>": {...}}``), ``last.pt`` (resumable checkpoint) and, once
@@ -28,6 +34,7 @@ from typing import Callable
 
 import torch
 
+from ibmvs import distributed
 from ibmvs.data.datasets import SyntheticDataset, collate, mix_seed, open_dataset
 from ibmvs.errors import InputError
 from ibmvs.io.atomic import atomic_write_text
@@ -94,11 +101,18 @@ class BatchStream:
     Infinite (synthetic) datasets are read in order: step ``k`` uses samples ``k B .. k B + B - 1``.
     Finite datasets are read in a random order per epoch (``seed``, epoch), dropping the last
     incomplete batch, and get :meth:`set_epoch` before each epoch.
+
+    With ``world_size`` ranks, ``B`` is the global batch and rank ``rank`` loads only its slice
+    :meth:`local_indices` (``B / world_size`` samples).
     """
 
-    def __init__(self, dataset, batch_size: int, seed: int, device: torch.device, num_workers: int = 0):
+    def __init__(self, dataset, batch_size: int, seed: int, device: torch.device, num_workers: int = 0,
+                 rank: int = 0, world_size: int = 1):
         self.dataset, self.batch_size, self.seed, self.device = dataset, batch_size, seed, device
         self.num_workers = num_workers
+        if batch_size % world_size:
+            raise InputError(f"--batch {batch_size} is not divisible by the {world_size} ranks of the run")
+        self.rank, self.world_size, self.local_batch = rank, world_size, batch_size // world_size
         self.infinite = bool(getattr(dataset, "infinite", False))
         if not self.infinite:
             self.steps_per_epoch = len(dataset) // batch_size
@@ -114,12 +128,17 @@ class BatchStream:
         order = torch.randperm(len(self.dataset), generator=torch.Generator().manual_seed(mix_seed(self.seed, epoch, 3)))
         return epoch, order[k * B:(k + 1) * B].tolist()
 
+    def local_indices(self, step: int) -> tuple[int, list[int]]:
+        """``(epoch, sample indices)`` of this rank's slice of the batch of step ``step``."""
+        epoch, idx = self.indices(step)
+        return epoch, idx[self.rank * self.local_batch:(self.rank + 1) * self.local_batch]
+
     def _to(self, batch: dict) -> dict:
         return {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
 
     def batch(self, step: int) -> dict:
-        """The collated batch of step ``step``, on the device."""
-        epoch, idx = self.indices(step)
+        """The collated batch (this rank's slice) of step ``step``, on the device."""
+        epoch, idx = self.local_indices(step)
         self.dataset.set_epoch(epoch)
         return self._to(collate([self.dataset[i] for i in idx]))
 
@@ -134,8 +153,8 @@ class BatchStream:
         while True:
             epoch, k = divmod(step, self.steps_per_epoch)
             self.dataset.set_epoch(epoch)
-            idx = [i for s in range(step, (epoch + 1) * self.steps_per_epoch) for i in self.indices(s)[1]]
-            loader = torch.utils.data.DataLoader(self.dataset, batch_size=self.batch_size, sampler=idx,
+            idx = [i for s in range(step, (epoch + 1) * self.steps_per_epoch) for i in self.local_indices(s)[1]]
+            loader = torch.utils.data.DataLoader(self.dataset, batch_size=self.local_batch, sampler=idx,
                                                  num_workers=self.num_workers, collate_fn=collate)
             for batch in loader:
                 yield step, self._to(batch)
@@ -219,9 +238,12 @@ class Trainer:
                  progress: bool = True, dataset=None):
         self.cfg = cfg.validate()
         self.run_dir = Path(run_dir)
+        self.dist = distributed.init_from_env(cfg.device)  # single-process context without torchrun
         self.log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
-        self.show_progress = progress
-        self.device = resolve_device(cfg.device)
+        if not self.dist.is_main:
+            self.log = lambda msg: None
+        self.show_progress = progress and self.dist.is_main
+        self.device = self.dist.device if self.dist.distributed else resolve_device(cfg.device)
         self.step = 0
         self.elapsed = 0.0  # training seconds over all invocations
         self.last_validation: dict | None = None
@@ -239,7 +261,10 @@ class Trainer:
             self.model = build_model(cfg)
         self.model.to(self.device)
         self.params = trainable_parameters(self.model, cfg.stage)
-        self.module = TrainingStep(self.model, cfg)  # replace by DDP(self.module) for distributed runs
+        self.module = TrainingStep(self.model, cfg)
+        if self.dist.distributed:  # gradients averaged over the ranks in backward
+            self.module = torch.nn.parallel.DistributedDataParallel(
+                self.module, device_ids=[self.device.index] if self.device.type == "cuda" else None)
         self.optimizer = build_optimizer(self.params, cfg)
         if payload is not None:
             self.optimizer.load_state_dict(payload["optimizer"])
@@ -247,12 +272,18 @@ class Trainer:
             self.elapsed = float(payload.get("elapsed", 0.0))
             self.last_validation = payload.get("validation")
             _set_rng_state(payload.get("rng", {}))
-            self._truncate_metrics(self.step)
+            if self.dist.is_main:
+                self._truncate_metrics(self.step)
             self.log(f"resuming stage {cfg.stage} from {last} at step {self.step}")
         elif resume:
             self.log(f"no {last}; starting stage {cfg.stage} from step 0")
+        steps = self.dist.gather(self.step)
+        if len(set(steps)) > 1:
+            raise InputError(f"{last}: the ranks resume from different steps {steps}; the run folder must be on "
+                             f"a filesystem that every rank sees")
         self.dataset = dataset if dataset is not None else build_dataset(cfg, self.device)
-        self.stream = BatchStream(self.dataset, cfg.batch_size, cfg.seed, self.device, cfg.num_workers)
+        self.stream = BatchStream(self.dataset, cfg.batch_size, cfg.seed, self.device, cfg.num_workers,
+                                  self.dist.rank, self.dist.world_size)
         self._val_scenes = None
 
     # -------------------------------------------------------------------- one step
@@ -267,7 +298,10 @@ class Trainer:
         with torch.autocast("cuda", dtype=torch.bfloat16) if amp else nullcontext():
             out = self.module(batch, step_generator(cfg.seed, step))
         loss = out.loss.float()  # (the losses are float32 already; autocast does not reach them)
-        if not torch.isfinite(loss):
+        per_iteration = list(out.info.get("per_iteration", []))
+        # the numbers to log, averaged over the ranks: a non-finite loss on any rank skips the step everywhere
+        numbers = self.dist.mean(torch.stack([x.detach().float() for x in [loss, *out.levels, *per_iteration]]))
+        if not torch.isfinite(numbers[0]):
             self.skipped_steps += 1
             self.optimizer.zero_grad(set_to_none=True)
             return {"loss": float("nan"), "levels": [float("nan")] * 3, "lr": lr, "skipped": True}
@@ -275,15 +309,18 @@ class Trainer:
         if cfg.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
         self.optimizer.step()
-        rec = {"loss": loss.item(), "levels": [float(x.detach()) for x in out.levels], "lr": lr}
+        numbers = numbers.tolist()
+        rec = {"loss": numbers[0], "levels": numbers[1:4], "lr": lr}
         if "per_iteration" in out.info:
-            rec["per_iteration"] = [float(x) for x in out.info["per_iteration"]]
+            rec["per_iteration"] = numbers[4:]
         if "t" in out.info:
             rec["t"] = out.info["t"]
         return rec
 
     # -------------------------------------------------------------------- files
     def _metrics(self, record: dict) -> None:
+        if not self.dist.is_main:
+            return
         self.run_dir.mkdir(parents=True, exist_ok=True)
         with open(self.run_dir / METRICS, "a", encoding="utf-8") as f:
             f.write(json.dumps(_strict_json(record)) + "\n")
@@ -304,23 +341,30 @@ class Trainer:
         atomic_write_text(path, "".join(x + "\n" for x in keep))
 
     def save(self, name: str = LAST) -> Path:
-        """Write a resumable checkpoint ``run_dir/name`` atomically."""
+        """Write a resumable checkpoint ``run_dir/name`` atomically (rank 0; every rank waits for it)."""
         path = self.run_dir / name
-        save_checkpoint(path, self.model, optimizer=self.optimizer.state_dict(), step=self.step, stage=self.cfg.stage,
-                        rng=_rng_state(), train_config=self.cfg.to_dict(), elapsed=self.elapsed,
-                        validation=self.last_validation)
+        if self.dist.is_main:
+            save_checkpoint(path, self.model, optimizer=self.optimizer.state_dict(), step=self.step,
+                            stage=self.cfg.stage, rng=_rng_state(), train_config=self.cfg.to_dict(),
+                            elapsed=self.elapsed, validation=self.last_validation)
+        self.dist.barrier()
         return path
 
     def save_final(self) -> Path:
-        """``run_dir/final.pt``: the weights with how they were trained (no optimizer state)."""
+        """``run_dir/final.pt``: the weights with how they were trained (no optimizer state; rank 0)."""
         path = self.run_dir / FINAL
-        save_checkpoint(path, self.model, step=self.step, stage=self.cfg.stage, train_config=self.cfg.to_dict(),
-                        elapsed=self.elapsed, validation=self.last_validation)
+        if self.dist.is_main:
+            save_checkpoint(path, self.model, step=self.step, stage=self.cfg.stage, train_config=self.cfg.to_dict(),
+                            elapsed=self.elapsed, validation=self.last_validation)
+        self.dist.barrier()
         return path
 
     # -------------------------------------------------------------------- validation
     def validate(self) -> dict:
-        """Held-out validation (full inference) at the current step; logged and returned."""
+        """Held-out validation (full inference) at the current step; logged and returned.
+
+        Every rank validates (the same scenes and weights) so that none waits for rank 0; only
+        rank 0 logs the result."""
         cfg = self.cfg
         if self._val_scenes is None:
             w, h = cfg.val_size
@@ -341,8 +385,9 @@ class Trainer:
             ``{"status": "done" | "paused", "step", "final": path or None, "validation": dict or None}``.
         """
         cfg = self.cfg
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(self.run_dir / CONFIG, json.dumps(cfg.to_dict(), indent=2) + "\n")
+        if self.dist.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(self.run_dir / CONFIG, json.dumps(cfg.to_dict(), indent=2) + "\n")
         budget = cfg.max_minutes * 60.0 if cfg.max_minutes > 0 else math.inf
         t_start = time.monotonic()
         progress = Progress(cfg.max_steps, self.step, f"stage {cfg.stage}") if self.show_progress else None
@@ -352,7 +397,9 @@ class Trainer:
         if self.step < cfg.max_steps:
             stream = self.stream.iterate(self.step)
             while self.step < cfg.max_steps:
-                if time.monotonic() - t_start >= budget or (stop_at is not None and self.step >= stop_at):
+                # (the ranks agree on the time budget: one stopping alone would leave the others waiting)
+                out_of_time = budget < math.inf and self.dist.any(time.monotonic() - t_start >= budget)
+                if out_of_time or (stop_at is not None and self.step >= stop_at):
                     status = "paused"
                     break
                 t0 = time.monotonic()

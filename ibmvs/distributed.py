@@ -14,8 +14,14 @@ step (e.g. one round of per-view depth maps), and at its end the ranks exchange 
 raises :class:`RankFailedError` with the same one-line message naming the failed rank and what
 it was doing (e.g. ``rank 1 failed on view 0003.png: RuntimeError: CUDA out of memory...``).
 The failed rank also writes its traceback to a record file. A rank that dies without raising
-(killed, segfault) is reported by ``torchrun``, which then stops the others; a rank that hangs is
-caught by the collective's timeout (``IBMVS_DIST_TIMEOUT`` seconds, default: PyTorch's 30 min).
+(killed, segfault) is reported by ``torchrun``, which then stops the others.
+
+Waiting. The synchronisation points of ibmvs (:meth:`DistContext.guard`, ``gather``, ``any``,
+``barrier``) use a gloo group on the CPU (a second group beside NCCL on GPUs) whose timeout,
+``IBMVS_DIST_TIMEOUT`` seconds (default :data:`DEFAULT_TIMEOUT_S`, 2 hours), bounds how long
+ranks wait for each other, e.g. while rank 0 alone prepares the workspace of a large scene, or
+for a rank that hangs. Tensor collectives (DDP, :meth:`DistContext.mean`) use the default group
+with PyTorch's timeout.
 
 See docs/DISTRIBUTED.md for how to launch runs on one or several machines.
 """
@@ -25,7 +31,7 @@ import contextlib
 import datetime
 import os
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, Sequence, TypeVar
 
@@ -39,8 +45,9 @@ T = TypeVar("T")
 
 #: Environment variables that ``torchrun`` sets for every worker and that :func:`init_from_env` needs.
 REQUIRED_ENV = ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
-#: Seconds a collective may wait for the slowest rank before the run fails (default: PyTorch's).
+#: Seconds the ranks may wait for each other at a synchronisation point before the run fails.
 TIMEOUT_ENV = "IBMVS_DIST_TIMEOUT"
+DEFAULT_TIMEOUT_S = 7200.0
 #: Fault injection for tests of the failure handling: the item (view name) of this name raises.
 FAIL_ENV = "IBMVS_FAIL_VIEW"
 
@@ -71,6 +78,7 @@ class DistContext:
         device: this rank's device (``cuda:LOCAL_RANK`` or ``cpu``).
         backend: ``"nccl"`` or ``"gloo"`` when a process group is joined, ``None`` for a single
             process without one (every collective is then a no-op).
+        group: the gloo group of the synchronisation points (``None``: the default group).
     """
 
     rank: int = 0
@@ -78,6 +86,7 @@ class DistContext:
     local_rank: int = 0
     device: torch.device = torch.device("cpu")
     backend: str | None = None
+    group: object = field(default=None, repr=False, compare=False)
 
     @property
     def is_main(self) -> bool:
@@ -92,12 +101,8 @@ class DistContext:
     # ------------------------------------------------------------------ collectives
     def barrier(self) -> None:
         """Wait until every rank is here (no-op for a single process)."""
-        if not self.distributed:
-            return
-        if self.backend == "nccl":
-            dist.barrier(device_ids=[self.device.index])
-        else:
-            dist.barrier()
+        if self.distributed:
+            dist.barrier(group=self.group)
 
     def shard(self, items: Sequence[T]) -> list[T]:
         """This rank's share of ``items`` (see :func:`shard`)."""
@@ -108,11 +113,13 @@ class DistContext:
         if not self.distributed:
             return [obj]
         out = [None] * self.world_size
-        dist.all_gather_object(out, obj)
+        dist.all_gather_object(out, obj, group=self.group)
         return out
 
     def mean(self, values: torch.Tensor) -> torch.Tensor:
-        """The element-wise mean of ``values`` over the ranks (a new tensor; same shape and device)."""
+        """The element-wise mean of ``values`` over the ranks (a new tensor; same shape and device).
+
+        On the default group (NCCL on GPUs): for steps that every rank reaches together."""
         if not self.distributed or self.world_size == 1:
             return values.clone()
         out = values.detach().to(self.device, torch.float64 if self.device.type == "cpu" else torch.float32).clone()
@@ -123,8 +130,8 @@ class DistContext:
         """True on every rank when ``flag`` is true on at least one."""
         if not self.distributed or self.world_size == 1:
             return bool(flag)
-        t = torch.tensor([1 if flag else 0], dtype=torch.int32, device=self.device)
-        dist.all_reduce(t, op=dist.ReduceOp.MAX)
+        t = torch.tensor([1 if flag else 0], dtype=torch.int32)
+        dist.all_reduce(t, op=dist.ReduceOp.MAX, group=self.group)
         return bool(t.item())
 
     @contextlib.contextmanager
@@ -132,7 +139,7 @@ class DistContext:
         """Run a step that may fail on every rank, then agree on its outcome.
 
         Every rank must enter the guard the same number of times (one collective at its end).
-        With one rank (or none) exceptions pass through unchanged.
+        Without a process group (no ``torchrun``) exceptions pass through unchanged.
 
         Args:
             what: what this rank does in the step, for the message (e.g. ``"view 0003.png"``).
@@ -142,7 +149,7 @@ class DistContext:
         Raises:
             RankFailedError: on every rank when at least one rank raised in the block.
         """
-        if not self.distributed or self.world_size == 1:
+        if not self.distributed:
             yield
             return
         error: BaseException | None = None
@@ -165,7 +172,8 @@ class DistContext:
                     if o is not None]
         if not failures:
             return
-        if len(failures) == self.world_size and len({(w, m) for _, w, m in failures}) == 1:
+        everywhere = len(failures) == self.world_size and len({(w, m) for _, w, m in failures}) == 1
+        if everywhere and (self.world_size > 1 or isinstance(error, IbmvsError)):
             message = failures[0][2]  # the same error everywhere (e.g. bad input): say it once
         else:
             message = "; ".join(f"rank {r} failed on {w}: {m}" for r, w, m in failures[:3])
@@ -175,7 +183,7 @@ class DistContext:
             message += f"; {hint}"
         main_failed = failures[0][0] == 0
         quiet = not (self.is_main or (error is not None and not main_failed))
-        raise RankFailedError(message, [(r, w, m) for r, w, m in failures], quiet) from error
+        raise RankFailedError(message, failures, quiet) from error
 
 
 def shard(items: Sequence[T], rank: int, world_size: int) -> list[T]:
@@ -248,10 +256,10 @@ def _int_env(name: str, default: int | None = None) -> int:
         raise InputError(f"torch.distributed: {name}={value!r} is not an integer") from None
 
 
-def _timeout() -> datetime.timedelta | None:
+def _timeout() -> datetime.timedelta:
     value = os.environ.get(TIMEOUT_ENV)
     if not value:
-        return None
+        return datetime.timedelta(seconds=DEFAULT_TIMEOUT_S)
     try:
         seconds = float(value)
     except ValueError:
@@ -264,7 +272,9 @@ def _timeout() -> datetime.timedelta | None:
 def init_from_env(device: str = "auto") -> DistContext:
     """Join the process group that ``torchrun`` describes, or return a single-process context.
 
-    Idempotent: when the default process group already exists it is used as it is.
+    Idempotent: when the default process group already exists it is used as it is (every rank
+    must then call this function at the same point: it may create the gloo group of the
+    synchronisation points, a collective call).
 
     Args:
         device: the ``--device`` option: ``auto`` (``cuda:LOCAL_RANK`` when CUDA is available,
@@ -286,7 +296,7 @@ def init_from_env(device: str = "auto") -> DistContext:
     local_world = _int_env("LOCAL_WORLD_SIZE", 1 if not dist.is_initialized() else dist.get_world_size())
     dev = _rank_device(device, local_rank, local_world)
     if dist.is_initialized():
-        return DistContext(dist.get_rank(), dist.get_world_size(), local_rank, dev, dist.get_backend())
+        return DistContext(dist.get_rank(), dist.get_world_size(), local_rank, dev, dist.get_backend(), _sync_group())
     missing = [k for k in REQUIRED_ENV if k not in os.environ]
     if missing:
         raise InputError(f"torch.distributed: {', '.join(missing)} not set (launch with torchrun)")
@@ -296,15 +306,30 @@ def init_from_env(device: str = "auto") -> DistContext:
     backend = "nccl" if dev.type == "cuda" else "gloo"
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
-    kwargs = {"timeout": _timeout()} if os.environ.get(TIMEOUT_ENV) else {}
-    if backend == "nccl":
-        kwargs["device_id"] = dev
-    dist.init_process_group(backend, init_method="env://", rank=rank, world_size=world_size, **kwargs)
-    return DistContext(rank, world_size, local_rank, dev, backend)
+    timeout = _timeout()
+    if backend == "nccl":  # PyTorch's timeout for the tensor collectives; a gloo group for the waits
+        dist.init_process_group(backend, init_method="env://", rank=rank, world_size=world_size, device_id=dev)
+    else:
+        dist.init_process_group(backend, init_method="env://", rank=rank, world_size=world_size, timeout=timeout)
+    return DistContext(rank, world_size, local_rank, dev, backend, _sync_group())
+
+
+_SYNC_GROUP: list = []  # [the gloo group of the synchronisation points] once made
+
+
+def _sync_group():
+    """The gloo group of the synchronisation points: the default group when it is gloo, else a new one."""
+    if not _SYNC_GROUP:
+        if dist.get_backend() == "gloo":
+            _SYNC_GROUP.append(None)
+        else:
+            _SYNC_GROUP.append(dist.new_group(backend="gloo", timeout=_timeout()))
+    return _SYNC_GROUP[0]
 
 
 def shutdown() -> None:
-    """Leave the default process group (if any)."""
+    """Leave the default process group (if any) and the groups made with it."""
+    _SYNC_GROUP.clear()
     if dist.is_available() and dist.is_initialized():
         dist.destroy_process_group()
 
@@ -329,5 +354,5 @@ def inject_fault(name: str) -> None:
 
 __all__ = [
     "DistContext", "RankFailedError", "init_from_env", "shard", "shutdown", "session", "inject_fault",
-    "FAIL_ENV", "TIMEOUT_ENV",
+    "FAIL_ENV", "TIMEOUT_ENV", "DEFAULT_TIMEOUT_S",
 ]

@@ -11,6 +11,7 @@ import os
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -184,9 +185,16 @@ def spawned(tmp_path_factory):
     out = tmp_path_factory.mktemp("spawned")
     env_backup = {k: os.environ.pop(k) for k in TORCHRUN_VARS if k in os.environ}
     try:
-        mp.start_processes(_worker, args=(2, free_port(), str(out)), nprocs=2, start_method="spawn")
+        ranks = mp.start_processes(_worker, args=(2, free_port(), str(out)), nprocs=2, start_method="spawn",
+                                   join=False)
     finally:
         os.environ.update(env_backup)
+    deadline = time.monotonic() + TIMEOUT
+    while not ranks.join(timeout=1):  # (raises when a rank raised)
+        if time.monotonic() > deadline:
+            for proc in ranks.processes:
+                proc.kill()
+            pytest.fail(f"the spawned ranks did not finish within {TIMEOUT} s")
     return out, [torch.load(out / f"result{r}.pt", weights_only=False) for r in range(2)]
 
 
@@ -247,8 +255,9 @@ def scene(tmp_path_factory):
 
 
 def recon_args(scene: Path, out: Path) -> list[str]:
-    return ["reconstruct", "--images", str(scene / "scene" / "images"), "--sparse", str(scene / "scene" / "sparse" / "0"),
-            "--out", str(out), "--weights", str(scene / "w.pt"), *RECON_ARGS]
+    return ["reconstruct", "--images", str(scene / "scene" / "images"),
+            "--sparse", str(scene / "scene" / "sparse" / "0"), "--out", str(out), "--weights", str(scene / "w.pt"),
+            *RECON_ARGS]
 
 
 @pytest.fixture(scope="module")
@@ -316,6 +325,23 @@ def test_a_failing_rank_ends_the_run_and_resume_completes_it(scene, reference, t
     assert summary["views_resumed"] == 1 and summary["views_computed"] == 3
     assert summary["ranks"]["views_per_rank"] == [2, 1]
     assert not (state / "rank1.error").exists()
+    assert_same_results(ref_out, out, names)
+
+
+def test_one_rank_under_torchrun_names_the_view_and_a_plain_run_resumes(scene, reference, tmp_path):
+    """One rank (the single-GPU torchrun case, here on gloo); the workspace is shared with plain runs."""
+    ref_out, ref_summary = reference
+    out = tmp_path / "cloud.ply"
+    names = sorted(ref_summary["per_view_s"])
+    proc = torchrun(recon_args(scene, out), nproc=1, **{distributed.FAIL_ENV: names[1]})
+    assert proc.returncode != 0
+    assert f"error: rank 0 failed on view {names[1]}: RuntimeError: injected failure" in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "ibmvs_cli", *recon_args(scene, out), "--resume", "--json"],
+                          capture_output=True, text=True, timeout=TIMEOUT, env=child_env())
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout)
+    assert summary["views_resumed"] == 1 and summary["ranks"] == {"world_size": 1, "backend": None,
+                                                                  "views_per_rank": [3]}
     assert_same_results(ref_out, out, names)
 
 

@@ -143,6 +143,8 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
     record = ws.root / "stereo" / "ibmvs_state" / f"rank{dctx.rank}.error"  # a failed rank's traceback
     with dctx.guard("preparing the working views", record):  # rank 0 fills the undistortion cache ...
         if dctx.is_main:
+            for stale in (ws.root / "stereo" / "ibmvs_state").glob("rank*.error"):  # of an earlier failed run
+                stale.unlink()
             ws.root.mkdir(parents=True, exist_ok=True)
             views = make_work_views(scene, ws.root, max_size)
     with dctx.guard("preparing the working views", record):  # ... that the other ranks then reuse
@@ -157,10 +159,9 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
             f"{max(max(v.size) for v in views)}")
     estimator = DepthEstimator(model, views, device, cfg.dtype, cfg.feature_cache)
     with dctx.guard("writing the workspace", record):
+        part = dctx.shard(range(len(views)))  # the depth-map-resolution images, in blocks over the ranks
+        ws.write_images([views[i] for i in part], lambda k: estimator.image(part[k]))
         if dctx.is_main:
-            for stale in (ws.root / "stereo" / "ibmvs_state").glob("rank*.error"):  # of an earlier failed run
-                stale.unlink()
-            ws.write_images(views, estimator.image)
             ws.write_sparse(scene, views)
             ws.write_cfgs(views, plan.sources)
             atomic_write_text(ws.root / "ibmvs_config.json", json.dumps(
@@ -198,7 +199,8 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
                     distributed.inject_fault(v.name)
                     tv = time.perf_counter()
                     depth, conf = estimator.estimate(i, plan.sources[i], d_ranges[i], cfg.iters)
-                    normals = normals_from_depth(torch.from_numpy(depth), torch.tensor(v.K, dtype=torch.float32)).numpy()
+                    K = torch.tensor(v.K, dtype=torch.float32)
+                    normals = normals_from_depth(torch.from_numpy(depth), K).numpy()
                     seconds = time.perf_counter() - tv
                     ws.write_view(v.name, keys[i], depth, conf, normals, seconds)
                     per_view_seconds[v.name] = seconds
@@ -252,7 +254,8 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
         "points": len(cloud), "cloud": str(cfg.out), "workspace": str(ws.root),
         "size": [W, H], "device": str(device), "dtype": cfg.dtype, "backend": ops.resolved_backend(cfg.backend),
         "times_s": times, "per_view_s": per_view_seconds,
-        "ranks": {"world_size": dctx.world_size, "backend": dctx.backend, "views_per_rank": [len(d) for d in per_rank]},
+        "ranks": {"world_size": dctx.world_size, "backend": dctx.backend,
+                  "views_per_rank": [len(d) for d in per_rank]},
         "fusion": {"config": fusion_cfg.__dict__, "diagnostics": diag.to_dict(), "explanation": diag.explain(fusion_cfg)},
     }
     atomic_write_text(ws.root / "ibmvs_summary.json", json.dumps(summary, indent=1, default=str))

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ibmvs.errors import FormatError, InputError
+from ibmvs.io.files import read_bytes
 from ibmvs.io.atomic import atomic_open
 
 #: model name -> (model id, parameter names), in COLMAP's order (src/colmap/sensor/models.h).
@@ -141,12 +142,7 @@ MODEL_FILES = ("cameras", "images", "points3D")
 
 
 def _read_bytes(path: Path) -> bytes:
-    try:
-        return path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: file not found") from None
-    except OSError as e:
-        raise InputError(f"{path}: cannot read the file ({e.strerror or e})") from None
+    return read_bytes(path)
 
 
 def _read_lines(path: Path) -> list[str]:

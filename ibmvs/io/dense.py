@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ibmvs.errors import FormatError, InputError
+from ibmvs.io.files import read_bytes
 from ibmvs.io.atomic import atomic_open
 
 _HEADER = re.compile(rb"(\d{1,12})&(\d{1,12})&(\d{1,12})&")
@@ -30,12 +31,7 @@ def read_dense_map(path: str | os.PathLike) -> np.ndarray:
         InputError: the file cannot be read. FormatError: bad header or wrong data size.
     """
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: file not found") from None
-    except OSError as e:
-        raise InputError(f"{path}: cannot read the file ({e.strerror or e})") from None
+    data = read_bytes(path)
     match = _HEADER.match(data)
     if match is None:
         raise FormatError(path, f"not a COLMAP dense map: header {data[:24]!r} is not 'W&H&C&'")

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ibmvs.errors import FormatError, InputError
+from ibmvs.io.files import read_bytes
 from ibmvs.io.atomic import atomic_write_text
 
 #: Depth planes that MVSNet assumes when a cam file gives only ``depth_min depth_interval``.
@@ -31,12 +32,7 @@ MVSNET_DEFAULT_NUM_DEPTH = 192
 
 
 def _read_tokens(path: Path) -> list[str]:
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: file not found") from None
-    except OSError as e:
-        raise InputError(f"{path}: cannot read the file ({e.strerror or e})") from None
+    data = read_bytes(path)
     try:
         return data.decode("utf-8").split()
     except UnicodeDecodeError as e:

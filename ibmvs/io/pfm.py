@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ibmvs.errors import FormatError, InputError
+from ibmvs.io.files import read_bytes
 from ibmvs.io.atomic import atomic_open
 
 _MAX_HEADER = 256  # bytes; a real header is about 20
@@ -39,12 +40,7 @@ def read_pfm(path: str | os.PathLike) -> np.ndarray:
         InputError: the file cannot be read. FormatError: it is not a valid PFM file.
     """
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: file not found") from None
-    except OSError as e:
-        raise InputError(f"{path}: cannot read the file ({e.strerror or e})") from None
+    data = read_bytes(path)
     kind, pos = _header_line(data, 0, path, "identifier")
     if kind not in ("PF", "Pf"):
         raise FormatError(path, f"not a PFM file: identifier {kind[:10]!r}, expected 'PF' or 'Pf'")

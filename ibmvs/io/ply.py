@@ -16,6 +16,7 @@ import numpy as np
 from plyfile import PlyData, PlyElement
 
 from ibmvs.errors import FormatError, InputError
+from ibmvs.io.files import read_bytes
 from ibmvs.io.atomic import atomic_open
 
 _U64 = struct.Struct("<Q")
@@ -151,12 +152,7 @@ def read_vis(path: str | os.PathLike) -> list[np.ndarray]:
         InputError: the file cannot be read. FormatError: truncated or trailing data.
     """
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise InputError(f"{path}: file not found") from None
-    except OSError as e:
-        raise InputError(f"{path}: cannot read the file ({e.strerror or e})") from None
+    data = read_bytes(path)
     if len(data) < 8:
         raise FormatError(path, "truncated: shorter than the 8-byte point count")
     (n,) = _U64.unpack_from(data, 0)

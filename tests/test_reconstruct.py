@@ -278,7 +278,7 @@ def test_middlebury_temple_ring_at_640x480(shared_data, tmp_path):
     keep = sorted(model.images)[:4]
     model.images = {k: model.images[k] for k in keep}
     write_model(model, tmp_path / "temple" / "sparse" / "0")
-    lo, hi = json.loads((tmp_path / "temple" / "depth_ranges.json").read_text())["union"]
+    lo, hi = info["depth_range"]
     out = tmp_path / "temple.ply"
     code, log = run_cli(["reconstruct", "--images", str(tmp_path / "temple" / "images"),
                          "--sparse", str(tmp_path / "temple" / "sparse" / "0"), "--out", str(out),

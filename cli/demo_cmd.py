@@ -20,8 +20,8 @@ def _size(text: str) -> tuple[int, int]:
 @click.option("--out", type=click.Path(path_type=Path), default=Path("ibmvs_demo"), show_default=True,
               help="Folder for the generated scene, the cloud and the workspace.")
 @click.option("--kind", type=click.Choice(["object", "room"]), default="object", show_default=True)
-@click.option("--views", type=int, default=8, show_default=True)
-@click.option("--size", default="256x192", show_default=True, help="Image size WxH.")
+@click.option("--views", type=int, default=6, show_default=True)
+@click.option("--size", default="192x144", show_default=True, help="Image size WxH.")
 @click.option("--seed", type=int, default=2026, show_default=True)
 @click.option("--iters", type=int, default=8, show_default=True)
 @click.option("--num-src", type=int, default=3, show_default=True)

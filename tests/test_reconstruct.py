@@ -291,3 +291,34 @@ def test_middlebury_temple_ring_at_640x480(shared_data, tmp_path):
     pad = 0.1 * (bmax - bmin)
     inside = np.all((xyz > bmin - pad) & (xyz < bmax + pad), axis=1)
     assert inside.mean() > 0.5, inside.mean()
+
+
+def test_demo_runs_end_to_end_and_reports_scores(random_weights, tmp_path):
+    result = CliRunner().invoke(cli, ["demo", "--out", str(tmp_path / "demo"), "--views", "4", "--size", "64x48",
+                                      "--iters", "3", "--num-src", "2", "--device", "cpu",
+                                      "--weights", str(random_weights)], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    assert "accuracy" in result.output and "F-score" in result.output
+    assert (tmp_path / "demo" / "cloud.ply").is_file()
+    assert (tmp_path / "demo" / "scene" / "gt" / "points.ply").is_file()
+
+
+def test_memory_estimate_lowers_the_resolution_or_stops(tiny_scene, random_weights, tmp_path, monkeypatch):
+    import ibmvs.reconstruct.pipeline as pipeline
+    from ibmvs.reconstruct.depth_stage import estimate_view_bytes
+
+    budget = estimate_view_bytes(64, 64, 2, "float32", 5) / 0.9  # room for a 64x64 view, not for 96x80
+    monkeypatch.setattr(pipeline, "available_bytes", lambda device: budget)
+    args = ["reconstruct", "--images", str(tiny_scene / "images"), "--sparse", str(tiny_scene / "sparse" / "0"),
+            "--out", str(tmp_path / "auto.ply"), "--iters", "2", "--num-src", "2", "--device", "cpu",
+            "--no-previews", "--weights", str(random_weights)]
+    result = CliRunner().invoke(cli, args + ["--json"], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    assert "lowering the resolution" in result.output
+    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    assert max(summary["size"]) <= 64
+    # with an explicit --max-size the run stops instead, before writing anything
+    args[6] = str(tmp_path / "explicit" / "cloud.ply")
+    code, log = run_cli(args + ["--max-size", "96"])
+    assert code == 2 and "lower --max-size" in log
+    assert not (tmp_path / "explicit").exists()

@@ -22,9 +22,9 @@ class DemoConfig:
     """Folder for the scene (``scene/``), the cloud and its workspace."""
     kind: str = "object"
     """Synthetic scene kind: ``object`` or ``room``."""
-    views: int = 8
+    views: int = 6
     """Number of views."""
-    size: tuple[int, int] = (256, 192)
+    size: tuple[int, int] = (192, 144)
     """Image size (W, H)."""
     seed: int = 2026
     """Scene seed (not used in training)."""

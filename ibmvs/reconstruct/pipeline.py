@@ -22,7 +22,7 @@ from ibmvs.model import DEFAULT_WEIGHTS, load_model
 from ibmvs.reconstruct.config import DEFAULT_MAX_SIZE, ReconstructConfig
 from ibmvs.reconstruct.depth_stage import DepthEstimator, available_bytes, estimate_view_bytes
 from ibmvs.reconstruct.previews import write_confidence_preview, write_depth_preview
-from ibmvs.reconstruct.views import WorkView, make_work_views, rescale_views
+from ibmvs.reconstruct.views import make_work_views, undistorted_sizes, working_size
 from ibmvs.reconstruct.workspace import Workspace
 from ibmvs.scene import Scene
 from ibmvs.view_selection import ViewSelectionConfig, plan_views
@@ -67,28 +67,30 @@ def _file_digest(path: Path) -> str:
     return h.hexdigest()[:16]
 
 
-def _fit_memory(views, cfg, device, log) -> list[WorkView]:
-    """Lower the resolution when a view would not fit (or stop when --max-size was given)."""
+def _fit_memory(sizes: list[tuple[int, int]], max_size: int, cfg, device, log) -> int:
+    """The largest ``max_size`` whose views fit in memory (or stop when --max-size was given).
+
+    ``sizes`` are the undistorted full sizes ``(W, H)``; nothing is written before this check.
+    """
     stride = 16
     for _ in range(8):
-        W = max(-(-v.size[0] // stride) * stride for v in views)
-        H = max(-(-v.size[1] // stride) * stride for v in views)
-        need = estimate_view_bytes(W, H, cfg.num_src, cfg.dtype, min(cfg.feature_cache, len(views)))
+        work = [working_size(w, h, max_size) for w, h in sizes]
+        W = max(-(-w // stride) * stride for w, _ in work)
+        H = max(-(-h // stride) * stride for _, h in work)
+        need = estimate_view_bytes(W, H, cfg.num_src, cfg.dtype, min(cfg.feature_cache, len(sizes)))
         free = available_bytes(device)
         if need <= 0.9 * free:
-            return views
-        side = max(W, H)
+            return max_size
         if cfg.max_size is not None:
             raise InputError(f"a {W}x{H} view needs about {need / 2**30:.1f} GiB but only {free / 2**30:.1f} GiB are "
                              f"free on {device}; lower --max-size (now {cfg.max_size})")
-        new_side = int(side * (0.9 * free / need) ** 0.5) // stride * stride
-        if new_side < 64:
-            raise InputError(f"not enough memory on {device} even for 64-pixel views ({free / 2**30:.2f} GiB free)")
+        new_side = int(max(W, H) * (0.9 * free / need) ** 0.5) // stride * stride
+        if new_side < 32:
+            raise InputError(f"not enough memory on {device} even for 32-pixel views ({free / 2**30:.2f} GiB free)")
         log(f"warning: a {W}x{H} view needs about {need / 2**30:.1f} GiB, {free / 2**30:.1f} GiB free on {device}; "
             f"lowering the resolution to a longest side of {new_side}")
-        views = rescale_views(views, new_side)
-    return views
-
+        max_size = new_side
+    return max_size
 
 def reconstruct(cfg: ReconstructConfig, log=None, progress: bool = True) -> dict:
     """Run the whole pipeline; returns the summary that is also written as JSON.
@@ -140,6 +142,12 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
     t0 = time.perf_counter()
     ws = Workspace(cfg.workspace)
     max_size = cfg.max_size if cfg.max_size is not None else DEFAULT_MAX_SIZE[device.type]
+    with dctx.guard("estimating the memory"):  # before anything is written
+        max_size = _fit_memory(undistorted_sizes(scene), max_size, cfg, device, log)
+    fitted = min(dctx.gather(max_size))  # every rank uses the resolution of the one with the least memory
+    if fitted < max_size:
+        log(f"warning: another rank has less free memory; every rank uses a longest side of {fitted}")
+    max_size = fitted
     record = ws.root / "stereo" / "ibmvs_state" / f"rank{dctx.rank}.error"  # a failed rank's traceback
     with dctx.guard("preparing the working views", record):  # rank 0 fills the undistortion cache ...
         if dctx.is_main:
@@ -150,13 +158,6 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
     with dctx.guard("preparing the working views", record):  # ... that the other ranks then reuse
         if not dctx.is_main:
             views = make_work_views(scene, ws.root, max_size)
-        views = _fit_memory(views, cfg, device, log)
-    # every rank uses the same views: those of the rank that needed the lowest resolution
-    side = max(max(v.size) for v in views)
-    views = min(dctx.gather(views), key=lambda vs: max(max(v.size) for v in vs))
-    if max(max(v.size) for v in views) < side:
-        log(f"warning: another rank has less free memory; every rank uses a longest side of "
-            f"{max(max(v.size) for v in views)}")
     estimator = DepthEstimator(model, views, device, cfg.dtype, cfg.feature_cache)
     with dctx.guard("writing the workspace", record):
         part = dctx.shard(range(len(views)))  # the depth-map-resolution images, in blocks over the ranks

@@ -9,7 +9,7 @@ import torch
 import torch.nn.functional as F
 
 from ibmvs.io.images import load_image
-from ibmvs.io.undistort import undistort_scene_images
+from ibmvs.io.undistort import undistort_scene_images, undistorted_camera
 from ibmvs.scene import Scene, pinhole_matrix
 
 
@@ -42,6 +42,20 @@ def working_size(width: int, height: int, max_size: int | None) -> tuple[int, in
     return max(1, round(width * s)), max(1, round(height * s))
 
 
+def undistorted_sizes(scene: Scene) -> list[tuple[int, int]]:
+    """``(W, H)`` of every view after undistortion, without touching the images."""
+    cams = {}
+    out = []
+    for v in scene.views:
+        if v.needs_undistortion:
+            if v.camera.id not in cams:
+                cams[v.camera.id] = undistorted_camera(v.camera)
+            out.append((int(cams[v.camera.id].width), int(cams[v.camera.id].height)))
+        else:
+            out.append((v.width, v.height))
+    return out
+
+
 def undistorted_views(scene: Scene, workspace: Path) -> list[tuple[str, Path, tuple[int, int], np.ndarray]]:
     """Per view ``(name, image path, (W, H), K)`` after undistortion to PINHOLE.
 
@@ -71,12 +85,3 @@ def make_work_views(scene: Scene, workspace: Path, max_size: int | None) -> list
     return views
 
 
-def rescale_views(views: list[WorkView], max_size: int) -> list[WorkView]:
-    """The same views at a smaller ``max_size`` (for the memory fallback)."""
-    out = []
-    for v in views:
-        W, H = v.full_size
-        w, h = working_size(W, H, max_size)
-        K_full = np.diag([W / v.size[0], H / v.size[1], 1.0]) @ v.K
-        out.append(WorkView(v.name, v.source_path, v.full_size, (w, h), np.diag([w / W, h / H, 1.0]) @ K_full, v.R, v.t))
-    return out

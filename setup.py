@@ -119,7 +119,9 @@ setup(
         "scipy>=1.10",
     ],
     extras_require={
-        "test": ["pytest>=7", "hypothesis>=6", "pycolmap>=3.10"],
+        # scikit-image: natural-image textures of the synthetic scenes and the Middlebury motorcycle pair
+        "data": ["scikit-image>=0.22"],
+        "test": ["pytest>=7", "hypothesis>=6", "pycolmap>=3.10", "scikit-image>=0.22"],
     },
     entry_points={"console_scripts": ["ibmvs=ibmvs_cli.main:main"]},
     ext_modules=EXT_MODULES,

@@ -363,3 +363,28 @@ def plan_views(
         observed_depths(scene), sources, cfg, [v.name for v in scene.views], override=depth_range, strict=strict
     )
     return ViewPlan(scores, sources, ranges)
+
+
+def geometric_sources(centers: np.ndarray, axes: np.ndarray, num_src: int, max_angle_deg: float = 60.0) -> list[list[int]]:
+    """Source views from the camera poses alone, for scenes without shared sparse points.
+
+    Candidates are the views whose optical axis is within ``max_angle_deg`` of the reference's;
+    they are ranked by the distance between the camera centres (nearest first), which on rings and
+    sweeps picks the neighbouring views.
+
+    Args:
+        centers: ``[N, 3]`` camera centres.
+        axes: ``[N, 3]`` unit optical axes (third row of each rotation, in world coordinates).
+        num_src: sources per view.
+    Returns:
+        Per view, up to ``num_src`` source indices.
+    """
+    centers = np.asarray(centers, np.float64)
+    axes = np.asarray(axes, np.float64)
+    cos_max = math.cos(math.radians(max_angle_deg))
+    dist = np.linalg.norm(centers[:, None] - centers[None], axis=-1)
+    out = []
+    for i in range(len(centers)):
+        ok = [j for j in np.argsort(dist[i], kind="stable") if j != i and axes[i] @ axes[j] >= cos_max and dist[i, j] > 0]
+        out.append([int(j) for j in ok[:num_src]])
+    return out

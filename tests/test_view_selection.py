@@ -232,3 +232,17 @@ def test_config_defaults_are_valid():
     cfg = ViewSelectionConfig().validate()
     assert (cfg.theta0, cfg.sigma1, cfg.sigma2, cfg.num_src) == (5.0, 1.0, 10.0, 4)
     assert cfg.percentiles == (1.0, 99.0) and cfg.margins == (0.75, 1.25)
+
+
+def test_geometric_sources_pick_ring_neighbours():
+    """Eight cameras on a ring looking at its centre: the sources are the adjacent cameras."""
+    from ibmvs.view_selection import geometric_sources
+
+    angles = np.arange(8) * (2 * np.pi / 8)
+    centers = np.stack([np.cos(angles), np.sin(angles), np.zeros(8)], 1)
+    axes = -centers  # unit optical axes towards the centre
+    src = geometric_sources(centers, axes, 2)
+    for i, s in enumerate(src):
+        assert sorted(s) == sorted([(i - 1) % 8, (i + 1) % 8])
+    # cameras facing away from each other are never sources
+    assert all(4 not in geometric_sources(centers, axes, 7, max_angle_deg=60.0)[0] for _ in [0])

@@ -25,7 +25,7 @@ from ibmvs.reconstruct.previews import write_confidence_preview, write_depth_pre
 from ibmvs.reconstruct.views import make_work_views, undistorted_sizes, working_size
 from ibmvs.reconstruct.workspace import Workspace
 from ibmvs.scene import Scene
-from ibmvs.view_selection import ViewSelectionConfig, plan_views
+from ibmvs.view_selection import ViewSelectionConfig, geometric_sources, plan_views
 
 
 def resolve_device(name: str) -> torch.device:
@@ -127,6 +127,13 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
         for w in plan.depth.warnings:
             log(f"warning: {w}")
         no_src = [scene.views[i].name for i, s in enumerate(plan.sources) if not s]
+        if no_src and cfg.depth_range is not None:  # no shared points (e.g. converted rings): use the poses
+            fallback = geometric_sources(np.stack([v.center for v in scene.views]),
+                                         np.stack([np.asarray(v.R)[2] for v in scene.views]), cfg.num_src)
+            plan.sources = [s or f for s, f in zip(plan.sources, fallback)]
+            log(f"warning: {len(no_src)} view(s) share no sparse points with other views; "
+                "their source views were chosen from the camera poses")
+            no_src = [scene.views[i].name for i, s in enumerate(plan.sources) if not s]
         if no_src:
             raise InputError(f"view {no_src[0]} shares no sparse points with any other view "
                              f"({len(no_src)} such view(s)); cannot pick source views")

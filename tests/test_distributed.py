@@ -136,13 +136,13 @@ class ListDataset(torch.utils.data.Dataset):
 def train_config(stage: int, batch: int) -> TrainConfig:
     # S of the samples = the stage's sources: no random source choice, so the step's draws do not
     # depend on the batch size (stage 3 draws its iteration t only)
-    return TrainConfig.for_stage(stage, num_sources=1 if stage == 2 else 2, iterations=2, lr=LR, batch_size=batch,
+    return TrainConfig.for_stage(stage, num_sources=1 if stage in (1, 2) else 2, iterations=2, lr=LR, batch_size=batch,
                                  max_steps=1, val_scenes=0, device="cpu", model=dict(TINY), seed=3)
 
 
 def one_step(stage: int, batch: int, run_dir: Path) -> dict:
     """Gradients after, parameters after and log record of step 0 of a fresh Trainer."""
-    S = 1 if stage == 2 else 2
+    S = 1 if stage in (1, 2) else 2
     trainer = Trainer(train_config(stage, batch), run_dir, progress=False, dataset=ListDataset(tiny_samples(2, S)),
                       log=lambda msg: None)
     rec = trainer.train_step(trainer.stream.batch(0), 0)
@@ -175,7 +175,7 @@ def _worker(rank: int, world: int, port: int, out_dir: str) -> None:
         except RankFailedError as e:
             result["all"] = (str(e), e.quiet)
         result["gather"] = ctx.gather(rank * 10)
-        for stage in (2, 3):
+        for stage in (1, 2, 3):
             result[f"stage{stage}"] = one_step(stage, 2, out / f"run{stage}")
     torch.save(result, out / f"result{rank}.pt")
 
@@ -215,7 +215,7 @@ def test_a_failing_rank_fails_every_rank_with_its_name_and_step(spawned):
     assert [r["gather"] for r in results] == [[0, 10], [0, 10]]
 
 
-@pytest.mark.parametrize("stage", [2, 3])
+@pytest.mark.parametrize("stage", [1, 2, 3])
 def test_two_ranks_step_equals_one_process_with_the_doubled_batch(spawned, stage, tmp_path):
     _, results = spawned
     ref = one_step(stage, 2, tmp_path / "single")
@@ -233,7 +233,7 @@ def test_two_ranks_step_equals_one_process_with_the_doubled_batch(spawned, stage
         np.testing.assert_allclose(res["rec"]["levels"], ref["rec"]["levels"], rtol=1e-5)
         if stage == 2:
             np.testing.assert_allclose(res["rec"]["per_iteration"], ref["rec"]["per_iteration"], rtol=1e-5)
-        else:
+        elif stage == 3:
             assert res["rec"]["t"] == ref["rec"]["t"]
     # the ranks agree exactly with each other (DDP averaged the gradients)
     a, b = (r[f"stage{stage}"] for r in results)

@@ -295,6 +295,8 @@ class Trainer:
             group["lr"] = lr
         self.optimizer.zero_grad(set_to_none=True)
         amp = cfg.amp and self.device.type == "cuda"
+        # where this rank's samples sit in the global batch (random draws are made for all of it)
+        batch = dict(batch, sample_offset=self.dist.rank * self.stream.local_batch, global_batch=cfg.batch_size)
         with torch.autocast("cuda", dtype=torch.bfloat16) if amp else nullcontext():
             out = self.module(batch, step_generator(cfg.seed, step))
         loss = out.loss.float()  # (the losses are float32 already; autocast does not reach them)

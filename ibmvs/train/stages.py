@@ -103,8 +103,10 @@ def stage1_loss(model: IBMVS, batch: dict, cfg: TrainConfig, rand: torch.Generat
     gt = ground_truth_pyramid(batch["ref_depth"])
     ctx = _context(model, batch)
     D_min, D_max, _ = inverse_depth_range(batch["depth_min"].float(), batch["depth_max"].float())
-    shape = (B, 1, 1, 1) if cfg.stage1_hypothesis == "constant" else (B, 1, H, W)
-    u = _uniform(rand, shape, D_min.device)
+    # draws for the whole (global) batch, then this rank's slice: DDP steps equal one-process steps
+    offset, total = int(batch.get("sample_offset", 0)), int(batch.get("global_batch", B))
+    shape = (total, 1, 1, 1) if cfg.stage1_hypothesis == "constant" else (total, 1, H, W)
+    u = _uniform(rand, shape, D_min.device)[offset:offset + B]
     hyp = (D_max.view(-1, 1, 1, 1) + u * (D_min - D_max).view(-1, 1, 1, 1)).expand(B, 1, H, W).contiguous()
     levels = model.decide(ctx, hyp)
     terms = multilevel_loss([lv.masks for lv in levels], hyp, gt, cfg.level_weights, cfg.prob_eps)

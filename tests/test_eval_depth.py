@@ -213,9 +213,15 @@ def test_dirs_bad_input(tmp_path):
     np.save(a / "v.npy", np.ones((2, 2, 3)))
     with pytest.raises(InputError, match="one-channel"):
         evaluate_depth_dirs(a, b)
-    np.save(a / "w.npy", np.ones((2, 2)))
-    write_pfm(a / "w.pfm", np.ones((2, 2)))
+    (a / "v.npy").unlink()
+    (b / "v.npy").unlink()
+    # the same view in two formats: the .pfm wins over the .npy (ibmvs synth writes both)
+    np.save(a / "w.npy", np.full((2, 2), 5.0))
+    write_pfm(a / "w.pfm", np.ones((2, 2), np.float32))
     np.save(b / "w.npy", np.ones((2, 2)))
+    assert evaluate_depth_dirs(a, b)["views"]["w"]["abs_rel"] == 0.0
+    # two maps of the same format for one view are ambiguous
+    write_pfm(a / "w.png.pfm", np.ones((2, 2), np.float32))
     with pytest.raises(InputError, match="two prediction maps"):
         evaluate_depth_dirs(a, b)
 

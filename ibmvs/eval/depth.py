@@ -261,13 +261,20 @@ def _list_maps(folder, kind: str, what: str) -> dict[str, Path]:
         if (folder / sub).is_dir():
             folder = folder / sub
             break
+    # one map per view: a COLMAP map before .pfm before .npy (``ibmvs synth`` writes both of the
+    # latter with the same content); two maps of the same format for one view are an error
+    suffixes = (_COLMAP_SUFFIXES[kind],) + _OTHER_SUFFIXES
+    rank = lambda p: next(i for i, s in enumerate(suffixes) if p.name.endswith(s))  # noqa: E731
     found: dict[str, Path] = {}
     for path in sorted(folder.iterdir()):
         key = _view_key(path.name, kind) if path.is_file() else None
         if key is None:
             continue
         if key in found:
-            raise InputError(f"{folder}: two {what} maps for view {key!r}: {found[key].name} and {path.name}")
+            if rank(found[key]) == rank(path):
+                raise InputError(f"{folder}: two {what} maps for view {key!r}: {found[key].name} and {path.name}")
+            if rank(path) > rank(found[key]):
+                continue
         found[key] = path
     return found
 

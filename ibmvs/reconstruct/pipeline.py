@@ -143,6 +143,10 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
         fusion_cfg = FusionConfig.preset(cfg.preset, min_consistent_views=cfg.min_consistent_views,
                                          reproj_error=cfg.reproj_error, rel_depth_error=cfg.rel_depth_error,
                                          confidence_threshold=cfg.min_confidence)
+        if cfg.min_consistent_views is None and fusion_cfg.min_consistent_views > cfg.num_src:
+            log(f"warning: the '{cfg.preset}' fusion preset asks for S_g={fusion_cfg.min_consistent_views} agreeing "
+                f"views but only {cfg.num_src} source views are used; using S_g={cfg.num_src} (set --min-views)")
+            fusion_cfg.min_consistent_views = cfg.num_src
     times["load"] = time.perf_counter() - t_start
 
     # 2. working views: undistortion (cached), resolution, memory ---------------------------

@@ -25,13 +25,7 @@ TINY_ARGS = ["bench", "--resolution", "64x48", "--iters", "2", "--repeats", "2",
              "--device", "cpu", "--backend", "torch", "--seed", "3"]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """The test machine's cores are shared; one thread keeps the tiny runs fast."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_cpu_thread")
 
 
 @pytest.fixture(scope="module")

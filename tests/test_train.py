@@ -29,15 +29,7 @@ def tiny_model() -> IBMVS:
     return IBMVS(ModelConfig(**TINY))
 
 
-@pytest.fixture(autouse=True)
-def torch_ops():
-    """The pure-PyTorch ops (no extension build inside these tests), one CPU thread."""
-    previous, threads = ops.get_backend(), torch.get_num_threads()
-    ops.set_backend("torch")
-    torch.set_num_threads(1)  # tiny tensors: thread hand-offs cost more than they save on a busy machine
-    yield
-    ops.set_backend(previous)
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("torch_ops")
 
 
 def tiny_sample(S: int, seed: int = 0, H: int = H, W: int = W) -> dict:

@@ -6,7 +6,6 @@ import json
 import pytest
 import torch
 
-from ibmvs import ops
 from ibmvs.model import load_model
 from ibmvs.model.checkpoint import read_checkpoint
 from ibmvs.train.loop import Trainer
@@ -18,14 +17,7 @@ RECIPE = (RecipeStage(1, dict(max_steps=2, seed=1)), RecipeStage(2, dict(max_ste
           RecipeStage(3, dict(max_steps=1, seed=3, num_sources=2)))
 
 
-@pytest.fixture(autouse=True)
-def torch_ops():
-    previous, threads = ops.get_backend(), torch.get_num_threads()
-    ops.set_backend("torch")
-    torch.set_num_threads(1)  # tiny tensors: thread hand-offs cost more than they save on a busy machine
-    yield
-    ops.set_backend(previous)
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("torch_ops")
 
 
 def test_default_recipe_is_valid():

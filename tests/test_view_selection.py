@@ -244,5 +244,5 @@ def test_geometric_sources_pick_ring_neighbours():
     src = geometric_sources(centers, axes, 2)
     for i, s in enumerate(src):
         assert sorted(s) == sorted([(i - 1) % 8, (i + 1) % 8])
-    # cameras facing away from each other are never sources
-    assert all(4 not in geometric_sources(centers, axes, 7, max_angle_deg=60.0)[0] for _ in [0])
+    # views whose axes differ by 60 degrees or more are never sources, however many are asked for
+    assert sorted(geometric_sources(centers, axes, 7, max_angle_deg=60.0)[0]) == [1, 7]

@@ -250,10 +250,9 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
         geo_normals = normals_from_depth(torch.from_numpy(geo), torch.tensor(v.K, dtype=torch.float32)).numpy()
         write_dense_map(ws.normal_map(v.name, "geometric"), geo_normals)
         if cfg.previews:
-            raw, conf = ws.read_view(v.name)
-            write_depth_preview(ws.preview(v.name, "depth"), raw)
+            write_depth_preview(ws.preview(v.name, "depth"), depths[i, :h, :w].numpy())  # read back above
             write_depth_preview(ws.preview(v.name, "geometric"), geo)
-            write_confidence_preview(ws.preview(v.name, "confidence"), conf)
+            write_confidence_preview(ws.preview(v.name, "confidence"), confs[i, :h, :w].numpy())
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     write_point_cloud(cfg.out, cloud.xyz, normals=cloud.normals, rgb=cloud.rgb)
     write_vis(cfg.out.with_name(cfg.out.name + ".vis"), cloud.visibility)

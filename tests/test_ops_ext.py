@@ -455,13 +455,16 @@ def _look_at(center, target):
     return R, -R @ center
 
 
-def test_model_backend_ext_matches_torch(ext):
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=[cuda, pytest.mark.gpu])])
+def test_model_backend_ext_matches_torch(ext, device):
+    if device == "cuda" and not _cuda_ok():
+        pytest.skip("the extension has no CUDA kernels")
     model_mod = pytest.importorskip("ibmvs.model")
     if not hasattr(model_mod, "IBMVS") or not hasattr(model_mod, "ViewCameras"):
         pytest.skip("ibmvs.model.IBMVS is not available yet")
     IBMVS, ModelConfig, ViewCameras = model_mod.IBMVS, model_mod.ModelConfig, model_mod.ViewCameras
     torch.manual_seed(0)
-    model = IBMVS(ModelConfig(iterations=2)).eval()
+    model = IBMVS(ModelConfig(iterations=2)).eval().to(device)
     H, W, S = 32, 48, 2
     K = intrinsic_matrix(40.0, 40.0, W / 2, H / 2)
     Rr, tr = _look_at([0.0, 0.0, 0.0], [0.0, 0.0, 2.0])
@@ -476,7 +479,8 @@ def test_model_backend_ext_matches_torch(ext):
         for backend in ("torch", "ext"):
             ops.set_backend(backend)
             with torch.no_grad():
-                outs[backend] = model(ref_img, src_img, cams, d_min, d_max, return_history=True)
+                outs[backend] = model(*(x.to(device) for x in (ref_img, src_img)), cams.to(device),
+                                      d_min.to(device), d_max.to(device), return_history=True)
     finally:
         ops.set_backend(previous)
     a, b = outs["torch"], outs["ext"]

@@ -45,6 +45,9 @@ class ViewCameras:
     R: torch.Tensor
     t: torch.Tensor
 
+    def to(self, *args, **kwargs) -> "ViewCameras":
+        return ViewCameras(*(x.to(*args, **kwargs) for x in (self.K_ref, self.K_src, self.R, self.t)))
+
     def check(self, B: int, S: int) -> None:
         for name, x, shape in (("K_ref", self.K_ref, (B, 3, 3)), ("K_src", self.K_src, (B, S, 3, 3)),
                                ("R", self.R, (B, S, 3, 3)), ("t", self.t, (B, S, 3))):

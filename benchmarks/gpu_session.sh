@@ -22,6 +22,7 @@ mkdir -p /tmp/site && ln -sfn "$PWD/cli" /tmp/site/ibmvs_cli
 export PYTHONPATH=$PWD:/tmp/site
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv,noheader | tee "$LOG/gpu.txt"
 python3 -c "import torch,sys;print('torch',torch.__version__,'cuda',torch.version.cuda,'py',sys.version.split()[0])" | tee -a "$LOG/gpu.txt"
+CARD=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -n1 | grep -oE 'H100|H200|A100|L40S' | tr A-Z a-z || true); CARD=${CARD:-gpu}
 pack() { tar -cf "$OUT/logs.tar" -C "$LOG" .; }
 has() { [[ $JOBS == *" $1 "* ]]; }
 T0=$(date +%s)
@@ -82,13 +83,13 @@ if has accuracy; then
   stamp "accuracy"
   W=$OUT/weights_fp16.pt; [ -f "$W" ] || W=""
   timeout ${ACC_TIMEOUT:-100} python3 benchmarks/accuracy.py ${W:+--weights $W} --scenes ${ACC_SCENES:-2} \
-      --max-minutes ${ACC_MIN:-1.0} --tag h100 --out-dir "$LOG" > "$LOG/accuracy.log" 2>&1
+      --max-minutes ${ACC_MIN:-1.0} --tag $CARD --out-dir "$LOG" > "$LOG/accuracy.log" 2>&1
   stamp "accuracy: done"; pack
 fi
 [ -n "$BG" ] && wait $BG
 if has opsbench; then
   stamp "opsbench"
-  timeout 150 python3 benchmarks/bench_ops.py --no-cpu --json "$LOG/ops_h100.json" > "$LOG/opsbench.log" 2>&1
+  timeout 150 python3 benchmarks/bench_ops.py --no-cpu --json "$LOG/ops_$CARD.json" > "$LOG/opsbench.log" 2>&1
   stamp "opsbench: done"; pack
 fi
 if has bench; then

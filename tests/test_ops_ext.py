@@ -200,6 +200,10 @@ def test_cpu_hypothesis_update_matches_reference(ext, fusion, dtype, tol):
     fused, none = ext.hypothesis_update_fused(inv, masks, logits_arg, step, fusion, write_per_source=False)
     assert none is None
     assert torch.equal(fused, h_ext)
+    for backend in ("torch", "ext"):  # the dispatcher's per_source=False: the same H^{t+1}, no H_s
+        h_only, no_hs = ops.hypothesis_update(inv, masks, logits_arg, step, fusion, per_source=False, backend=backend)
+        assert no_hs is None
+        assert torch.equal(h_only, h_ref if backend == "torch" else h_ext)
 
 
 def test_cpu_hypothesis_update_mixed_dtypes_and_extreme_logits(ext):

@@ -188,7 +188,8 @@ class IBMVS(nn.Module):
             step = R / 2 ** (t + 1)  # ΔR^t = R / 2^(t+1)
             # Eq. 2: H_s^{t+1} = H^t - ΔR^t (2 B_s^t - 1);  Eq. 3: H^{t+1} = Σ_s W_s H_s / Σ_s W_s
             with record_function("ibmvs.update"):
-                H_next, H_s = ops.hypothesis_update(H, full.masks, full.weights_logit, step, self.cfg.fusion)
+                H_next, H_s = ops.hypothesis_update(H, full.masks, full.weights_logit, step, self.cfg.fusion,
+                                                    per_source=return_history)
             if return_history:
                 history.append(Iteration(t, H, levels, H_s))
             H = H_next.detach()  # no back-propagation across iterations

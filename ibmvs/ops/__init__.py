@@ -53,9 +53,9 @@ def epipolar_deform_conv(src_feat, inv_depth, K_ref_inv, K_src, R, t, weight, bi
     return _impl(backend).epipolar_deform_conv(src_feat, inv_depth, K_ref_inv, K_src, R, t, weight, bias)
 
 
-def hypothesis_update(inv_depth, masks, weights_logit, step, fusion="wnet", backend=None):
+def hypothesis_update(inv_depth, masks, weights_logit, step, fusion="wnet", per_source=True, backend=None):
     """See :func:`ibmvs.ops._torch_impl.hypothesis_update`."""
-    return _impl(backend).hypothesis_update(inv_depth, masks, weights_logit, step, fusion)
+    return _impl(backend).hypothesis_update(inv_depth, masks, weights_logit, step, fusion, per_source)
 
 
 def entropy(masks, eps=_torch_impl.ENTROPY_EPS, backend=None):

@@ -387,16 +387,17 @@ def hypothesis_update(
     weights_logit: torch.Tensor | None,
     step: torch.Tensor,
     fusion: str = "wnet",
+    per_source: bool = True,
 ):
-    """Compiled :func:`ibmvs.ops._torch_impl.hypothesis_update`: ``(H^{t+1} [B, 1, H, W], H_s [B, S, H, W])``.
+    """Compiled :func:`ibmvs.ops._torch_impl.hypothesis_update`: ``(H^{t+1} [B, 1, H, W], H_s [B, S, H, W] or None)``.
 
     The kernel has no backward: when autograd needs a gradient through the update (an input
     requires grad and grad mode is on), the differentiable reference is used instead.
     """
     if _needs_grad(inv_depth, masks, weights_logit if fusion == "wnet" else None, step):
         _check_update(inv_depth, masks, weights_logit, step, fusion)
-        return _torch_impl.hypothesis_update(inv_depth, masks, weights_logit, step, fusion)
-    return hypothesis_update_fused(inv_depth, masks, weights_logit, step, fusion, write_per_source=True)
+        return _torch_impl.hypothesis_update(inv_depth, masks, weights_logit, step, fusion, per_source)
+    return hypothesis_update_fused(inv_depth, masks, weights_logit, step, fusion, write_per_source=per_source)
 
 
 # ---------------------------------------------------------------------------------------------- entropy

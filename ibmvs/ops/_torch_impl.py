@@ -94,6 +94,7 @@ def hypothesis_update(
     weights_logit: torch.Tensor | None,
     step: torch.Tensor,
     fusion: str = "wnet",
+    per_source: bool = True,
 ):
     """One IB-MVS hypothesis update with fusion over sources (Eq. 2 and 3 of the paper).
 
@@ -107,20 +108,23 @@ def hypothesis_update(
         weights_logit: ``[B, S, H, W]`` W-Net outputs ``w_s^t`` (ignored for ``fusion='mean'``).
         step: ``[B]`` step ``R / 2^(t+1)`` per view.
         fusion: ``'wnet'`` or ``'mean'``.
+        per_source: return ``H_s^{t+1}`` too (else ``None`` in its place; the compiled kernel
+            then skips writing it).
     Returns:
-        ``(H^{t+1} [B, 1, H, W], H_s^{t+1} [B, S, H, W])`` in float32 (or float64 for float64 input).
+        ``(H^{t+1} [B, 1, H, W], H_s^{t+1} [B, S, H, W] or None)`` in float32 (or float64 for
+        float64 input).
     """
     dtype = torch.float64 if inv_depth.dtype == torch.float64 else torch.float32
     h = inv_depth.to(dtype)
-    per_source = h - step.to(dtype).view(-1, 1, 1, 1) * (2.0 * masks.to(dtype) - 1.0)
+    hs = h - step.to(dtype).view(-1, 1, 1, 1) * (2.0 * masks.to(dtype) - 1.0)
     if fusion == "mean":
-        fused = per_source.mean(dim=1, keepdim=True)
+        fused = hs.mean(dim=1, keepdim=True)
     elif fusion == "wnet":
         w = torch.softmax(-weights_logit.to(dtype), dim=1)  # = exp(-w_s) / sum_s exp(-w_s)
-        fused = (w * per_source).sum(dim=1, keepdim=True)
+        fused = (w * hs).sum(dim=1, keepdim=True)
     else:
         raise ValueError(f"unknown fusion mode {fusion!r} (expected 'wnet' or 'mean')")
-    return fused, per_source
+    return fused, (hs if per_source else None)
 
 
 def fuse_masks(masks: torch.Tensor, weights_logit: torch.Tensor | None, fusion: str = "wnet") -> torch.Tensor:

@@ -136,7 +136,7 @@ def stage2_loss(model: IBMVS, batch: dict, cfg: TrainConfig, rand: torch.Generat
         step = R / 2 ** (t + 1)  # ΔR^t (negative)
         full = levels[-1]
         # Eq. 2 with the single source: H^{t+1} = H^t - ΔR^t (2 B^t - 1)
-        hyp, _ = ops.hypothesis_update(hyp, full.masks.detach(), None, step, "mean")
+        hyp, _ = ops.hypothesis_update(hyp, full.masks.detach(), None, step, "mean", per_source=False)
         hyp = hyp.detach()
     return StageLoss(acc.total, acc.levels, {"per_iteration": per_iteration})
 
@@ -160,7 +160,8 @@ def stage3_loss(model: IBMVS, batch: dict, cfg: TrainConfig, rand: torch.Generat
         for t in range(t_loss):
             full = model.decide(ctx, hyp)[-1]
             # Eq. 2 and 3: H_s^{t+1} = H^t - ΔR^t (2 B_s^t - 1);  H^{t+1} = Σ_s W_s H_s / Σ_s W_s
-            hyp, _ = ops.hypothesis_update(hyp, full.masks, full.weights_logit, R / 2 ** (t + 1), cfg.fusion)
+            hyp, _ = ops.hypothesis_update(hyp, full.masks, full.weights_logit, R / 2 ** (t + 1), cfg.fusion,
+                                           per_source=False)
     hyp = hyp.detach()
     levels = model.decide(ctx, hyp)
     masks = [torch.cat([lv.masks, ops.fuse_masks(lv.masks, lv.weights_logit, cfg.fusion)], 1) for lv in levels]

@@ -44,9 +44,12 @@ RESOLUTIONS = ((1984, 1312), (1920, 1056), (1152, 864), (928, 512))
 QUICK_RESOLUTIONS = ((1984, 1312), (928, 512))
 #: (backend, dtype) in the order they run at each resolution (most important first)
 PATHS = (("ext", "bfloat16"), ("ext", "float32"), ("torch", "bfloat16"), ("torch", "float32"))
-#: lever settings measured after the sweep (largest resolution, backend auto, bfloat16)
-LEVERS = ({"cudnn_benchmark": False, "channels_last": False}, {"cudnn_benchmark": True, "channels_last": True},
-          {"cudnn_benchmark": False, "channels_last": True})
+#: lever settings measured after the sweep (largest resolution, backend auto, bfloat16); a setting
+#: left out takes the default that the main table uses (cudnn.benchmark on; channels-last on CUDA
+#: and the source chunk by image size, as ``ibmvs reconstruct``)
+LEVERS = ({"channels_last": False, "source_chunk": 0}, {"channels_last": True, "source_chunk": 0},
+          {"channels_last": True, "source_chunk": 2}, {"channels_last": True, "source_chunk": 1},
+          {"channels_last": False, "source_chunk": 1}, {"cudnn_benchmark": False})
 
 
 def log(msg: str) -> None:
@@ -83,6 +86,7 @@ def _summary(report: dict, floor: dict) -> dict:
         "stages_ms": {s: stages[s][key] for s in STAGES} if stages else None,
         "floor": floor,
         "x_floor": t / 1e3 / floor["floor_s"] if floor else None,
+        "levers": report["levers"],
         "report": report,
     }
 
@@ -144,12 +148,15 @@ def markdown(results: dict) -> str:
             out.append(f"| {c['resolution']} | {c['backend']} | {c['dtype']} | "
                        + " | ".join(_fmt(c["stages_ms"][s]) for s in STAGES) + " |")
     if results["levers"]:
-        out += ["", "Levers (largest resolution, ops auto, bfloat16; cudnn.benchmark=True, channels_last=False is the "
-                "main table's row):", "",
-                "| cudnn.benchmark | channels_last | ms / view | peak alloc GB | <1 % | status |", "|---|---|---:|---:|---:|---|"]
+        out += ["", "Levers (largest resolution, ops auto, bfloat16; the main table's rows use the defaults: "
+                "cudnn.benchmark on, channels-last on CUDA, source chunk by image size):", "",
+                "| cudnn.benchmark | channels_last | source chunk | ms / view | peak alloc GB | <1 % | status |",
+                "|---|---|---:|---:|---:|---:|---|"]
         for c in results["levers"]:
             ok = c["status"] == "ok"
-            out.append(f"| {c['cudnn_benchmark']} | {c['channels_last']} | {_fmt(c.get('view_ms')) if ok else '-'} | "
+            lv = c.get("levers") or c
+            out.append(f"| {lv.get('cudnn_benchmark', '-')} | {lv.get('channels_last', '-')} | {lv.get('source_chunk', '-')} | "
+                       f"{_fmt(c.get('view_ms')) if ok else '-'} | "
                        f"{_fmt((c.get('peak_allocated_bytes') or 0) / 1e9, '.2f') if ok and c.get('peak_allocated_bytes') else '-'} | "
                        f"{_fmt(100 * c['under']['1%'], '.2f') if ok and c['under']['1%'] is not None else '-'} | "
                        f"{c['status']} |")
@@ -158,7 +165,7 @@ def markdown(results: dict) -> str:
         out += ["", "Errors:", ""]
         for c in failed:
             what = (f"{c['resolution']} {c['requested_backend']} {c['dtype']}" if "resolution" in c
-                    else f"lever cudnn.benchmark={c['cudnn_benchmark']} channels_last={c['channels_last']}")
+                    else f"lever {c.get('levers') or {k: c.get(k) for k in ('cudnn_benchmark', 'channels_last', 'source_chunk')}}")
             out.append(f"- {what}: {c['status']}: {c['error']}")
     out += ["", "Floor: FLOP floor = FLOPs / measured matmul rate (bf16; TF32 for float32 when cuDNN may use TF32); "
             "byte floor = per-layer minimum bytes / measured copy rate; × floor = measured / max(FLOP, byte floor)."]

@@ -138,6 +138,16 @@ def bench_conv(rows, device, dtype, N, C, Cout, H, W, reps, warmup, with_referen
     flops_f, bytes_f, flops_b, bytes_b = conv_counts(N, C, Cout, H, W, H, W, elt)
     impls = [("ext", _ext.epipolar_deform_conv)] + ([("torch", ref.epipolar_deform_conv)] if with_reference else [])
     results = {}
+    if device.type == "cuda":  # the channels-last kernel (what inference uses on a GPU), forward only
+        nhwc = dict(inp, src_feat=inp["src_feat"].contiguous(memory_format=torch.channels_last))
+        with torch.no_grad():
+            fwd = lambda: _ext.epipolar_deform_conv(**nhwc)  # noqa: E731
+            ms = timeit(fwd, device, reps, warmup)
+            mem = peak_mib(fwd, device)
+        rows.append(dict(op="deform_conv fwd", impl="ext NHWC", device=str(device), dtype=str(dtype).split(".")[-1],
+                         size=f"{W}x{H}", N=N, C=C, Cout=Cout, ms=ms, peak_mib=mem,
+                         gflops=flops_f / (ms * 1e-3) / 1e9, gbps=bytes_f / (ms * 1e-3) / 1e9))
+        results[("fwd", "ext NHWC")] = rows[-1]
     for name, fn in impls:
         with torch.no_grad():
             fwd = lambda: fn(**inp)  # noqa: E731
@@ -166,14 +176,27 @@ def bench_conv(rows, device, dtype, N, C, Cout, H, W, reps, warmup, with_referen
         results[("fwdbwd", name)] = rows[-1]
         del src, w, b, args, cot
     if with_reference:
+        # error against the float32 reference on the same (rounded) inputs: the pure-PyTorch op run
+        # in float16/bfloat16 places its samples with a grid of that precision, so it is no oracle there
+        exact = {k: (v.float() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in inp.items()}
         with torch.no_grad():
-            diff = (_ext.epipolar_deform_conv(**inp).float() - ref.epipolar_deform_conv(**inp).float()).abs().max().item()
+            oracle = ref.epipolar_deform_conv(**exact).float()
+            for name, fn, args in (("ext", _ext.epipolar_deform_conv, inp), ("torch", ref.epipolar_deform_conv, inp),
+                                   ("ext NHWC", _ext.epipolar_deform_conv,
+                                    dict(inp, src_feat=inp["src_feat"].contiguous(memory_format=torch.channels_last)))):
+                if ("fwd", name) in results:
+                    err = (fn(**args).float() - oracle).abs()
+                    results[("fwd", name)]["max_abs_err_vs_fp32"] = err.max().item()
+                    results[("fwd", name)]["rel_err_vs_fp32"] = (err.norm() / oracle.norm()).item()
         for kind in ("fwd", "fwdbwd"):
-            e, r = results[(kind, "ext")], results[(kind, "torch")]
-            e["speedup_vs_torch"] = r["ms"] / e["ms"]
-            if e["peak_mib"] and r["peak_mib"]:
-                e["memory_ratio_vs_torch"] = r["peak_mib"] / e["peak_mib"]
-        results[("fwd", "ext")]["max_abs_diff_vs_torch"] = diff
+            r = results[(kind, "torch")]
+            for impl in ("ext", "ext NHWC"):
+                e = results.get((kind, impl))
+                if e is None:
+                    continue
+                e["speedup_vs_torch"] = r["ms"] / e["ms"]
+                if e["peak_mib"] and r["peak_mib"]:
+                    e["memory_ratio_vs_torch"] = r["peak_mib"] / e["peak_mib"]
     return rows
 
 
@@ -286,8 +309,9 @@ def main(argv=None):
         bench_update(rows, cpu, 1, a.sources, H, W, a.cpu_reps, 1, None, with_ref)
     print_table(rows)
     for r in rows:
-        if "max_abs_diff_vs_torch" in r:
-            print(f"max |ext - torch| {r['device']} {r['dtype']}: {r['max_abs_diff_vs_torch']:.3g}")
+        if "max_abs_err_vs_fp32" in r:
+            print(f"{r['impl']:>9} {r['device']} {r['dtype']:>8}: vs the float32 reference max |err| "
+                  f"{r['max_abs_err_vs_fp32']:.3g}, ||err|| / ||ref|| {r['rel_err_vs_fp32']:.2g}")
     if a.json:
         with open(a.json, "w", encoding="utf-8") as fh:
             json.dump(dict(meta=meta, rows=rows), fh, indent=1)

@@ -4,8 +4,8 @@
 # JOBS (run in this order):
 #   train     three training stages in the foreground (S1_MIN/S2_MIN/S3_MIN minutes each;
 #             carry/init.pt, if present, initialises stage 1; carry/resume_s3.pt resumes stage 3 only)
-#   checks    in the background while training: JIT build of the CUDA ops, their tests,
-#             the one-rank NCCL torchrun check (benchmarks/nccl_check.sh)
+#   checks    in the background while training: JIT build of the CUDA ops, the GPU tests
+#             (pytest -m gpu), the one-rank NCCL torchrun check (benchmarks/nccl_check.sh; NCCL_CHECK=0 skips)
 #   accuracy  benchmarks/accuracy.py with the weights just trained
 #   opsbench  benchmarks/bench_ops.py (quiet GPU)
 #   bench     benchmarks/bench_depth.py (quiet GPU; BENCH_MIN minutes)
@@ -33,9 +33,8 @@ if has checks; then
   ( stamp "checks: ext build"
     IBMVS_BACKEND=ext python3 -c "from ibmvs.ops import _ext; print('ext available:', _ext.available(True), _ext.build_info() if hasattr(_ext, 'build_info') else '')" > "$LOG/ext_build.log" 2>&1
     stamp "checks: ext tests"
-    timeout 200 python3 -m pytest -q -rs tests/test_ops_ext.py tests/test_model_ext.py 2>&1 | tail -n 80 > "$LOG/ext_tests.log"
-    stamp "checks: nccl"
-    timeout 150 bash benchmarks/nccl_check.sh > "$LOG/nccl.log" 2>&1
+    timeout 200 python3 -m pytest -q -rs -m gpu --continue-on-collection-errors tests/ 2>&1 | tail -n 80 > "$LOG/ext_tests.log"
+    if [ "${NCCL_CHECK:-1}" = 1 ]; then stamp "checks: nccl"; timeout 150 bash benchmarks/nccl_check.sh > "$LOG/nccl.log" 2>&1; fi
     stamp "checks: done" ) &
   BG=$!
 fi

@@ -3,7 +3,7 @@
     python benchmarks/validate_weights.py CKPT [--fusion mean|wnet]
 
 Seeds 500-502 per kind lie in the validation range (0-999) that training never uses. Each scene
-has 5 views at 128x96; view 0 is the reference, views 1-4 the sources (S = 4), T = 8, depth range
+has 5 views at 128x96 (``--size``); view 0 is the reference, views 1-4 the sources (S = 4), T = 8, depth range
 [0.95 min, 1.05 max] of the valid GT depths. Prints one JSON object (pixel-pooled per kind).
 """
 from __future__ import annotations
@@ -25,8 +25,10 @@ SEEDS = (500, 501, 502)
 @click.command()
 @click.argument("checkpoint")
 @click.option("--fusion", type=click.Choice(["checkpoint", "mean", "wnet"]), default="checkpoint", show_default=True)
-def main(checkpoint, fusion):
+@click.option("--size", default="128x96", show_default=True, help="WIDTHxHEIGHT of the validation scenes.")
+def main(checkpoint, fusion, size):
     torch.set_num_threads(1)
+    width, height = (int(x) for x in size.lower().split("x"))
     model = load_model(checkpoint)
     if fusion != "checkpoint":
         model.cfg.fusion = fusion
@@ -34,7 +36,7 @@ def main(checkpoint, fusion):
     for kind in ("object", "room"):
         preds, gts = [], []
         for seed in SEEDS:
-            sc = generate_scene(SynthConfig(kind=kind, num_views=5, width=128, height=96, seed=seed))
+            sc = generate_scene(SynthConfig(kind=kind, num_views=5, width=width, height=height, seed=seed))
             R, t = relative_pose(sc.R[0].double(), sc.t[0].double(), sc.R[1:].double(), sc.t[1:].double())
             cams = ViewCameras(sc.K[:1], sc.K[1:][None], R[None].float(), t[None].float())
             d_min, d_max = sc.depth_ranges[0]
@@ -44,7 +46,7 @@ def main(checkpoint, fusion):
         m = depth_metrics(np.concatenate(preds)[None], np.concatenate(gts)[None])
         result[kind] = {"under_1": m["under"]["1%"], "under_2": m["under"]["2%"], "under_5": m["under"]["5%"],
                         "abs_rel": m["abs_rel"]}
-    result["setting"] = (f"seeds {SEEDS[0]}-{SEEDS[-1]} per kind (validation range), 128x96, reference view 0, "
+    result["setting"] = (f"seeds {SEEDS[0]}-{SEEDS[-1]} per kind (validation range), {width}x{height}, reference view 0, "
                          "S=4 (views 1-4), T=8, GT depth range [0.95 min, 1.05 max]")
     click.echo(json.dumps(result))
 

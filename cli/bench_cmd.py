@@ -31,17 +31,20 @@ from ibmvs.bench import BenchConfig, format_report, jsonable, parse_resolution, 
 @click.option("--weights", default=None, help="Checkpoint (default: the shipped weights).")
 @click.option("--cudnn-benchmark/--no-cudnn-benchmark", default=True, show_default=True,
               help="torch.backends.cudnn.benchmark (autotuned convolutions).")
-@click.option("--channels-last/--no-channels-last", default=False, show_default=True,
-              help="Channels-last (NHWC) weights and inputs.")
+@click.option("--channels-last/--no-channels-last", default=None,
+              help="Channels-last (NHWC) weights and inputs [default: on CUDA, as reconstruct].")
+@click.option("--source-chunk", type=click.IntRange(min=0), default=None,
+              help="Sources per D-Net/W-Net batch, 0 = all [default: by image size, as reconstruct].")
 @click.option("--profile/--no-profile", default=True, show_default=True, help="Per-stage breakdown (one extra view).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of the table.")
 def command(resolution, sources, iters, dtype, backend, device, warmup, repeats, views, scene_kind, seed, weights,
-            cudnn_benchmark, channels_last, profile, as_json):
+            cudnn_benchmark, channels_last, source_chunk, profile, as_json):
     """Benchmark the depth estimation on a synthetic scene."""
     cfg = BenchConfig(
         resolution=parse_resolution(resolution), sources=sources, iters=iters, dtype=dtype, backend=backend,
         device=device, warmup=warmup, repeats=repeats, views=views, seed=seed, weights=weights,
-        scene_kind=scene_kind, cudnn_benchmark=cudnn_benchmark, channels_last=channels_last, profile=profile,
+        scene_kind=scene_kind, cudnn_benchmark=cudnn_benchmark, channels_last=channels_last, source_chunk=source_chunk,
+        profile=profile,
     ).validate()
     report = run_bench(cfg, log=lambda msg: click.echo(msg, err=True))
     if as_json:

@@ -71,8 +71,9 @@ void epipolar_conv_backward_cpu(const at::Tensor& grad_out, const at::Tensor& sr
                                 at::Tensor& grad_weight);
 
 #ifdef IBMVS_WITH_CUDA
+//! nhwc: src and out are channels-last contiguous ([N, H, W, C] in memory), else contiguous.
 void epipolar_conv_forward_cuda(const at::Tensor& src, const at::Tensor& hyp, const at::Tensor& cams,
-                                const at::Tensor& weight, const at::Tensor& bias, at::Tensor& out);
+                                const at::Tensor& weight, const at::Tensor& bias, at::Tensor& out, bool nhwc);
 void epipolar_conv_backward_cuda(const at::Tensor& grad_out, const at::Tensor& src, const at::Tensor& hyp,
                                  const at::Tensor& cams, const at::Tensor& weight, at::Tensor& grad_src,
                                  at::Tensor& grad_weight);

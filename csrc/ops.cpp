@@ -95,7 +95,13 @@ at::Tensor epipolar_deform_conv_forward(const at::Tensor& src_feat, const at::Te
                                         const std::optional<at::Tensor>& bias) {
   const bool has_bias = bias.has_value() && bias->defined();
   const ConvDims d = check_conv_args(src_feat, inv_depth, K_ref_inv, K_src, R, t, weight, has_bias ? &*bias : nullptr);
-  at::Tensor out = at::empty({d.N, d.Cout, d.H, d.W}, src_feat.options());
+  // CUDA reads channels-last features as they are (and writes a channels-last output); every
+  // other layout is made contiguous (NCHW) first
+  const bool nhwc = src_feat.is_cuda() && !src_feat.is_contiguous() &&
+                    src_feat.is_contiguous(at::MemoryFormat::ChannelsLast);
+  at::Tensor out = at::empty({d.N, d.Cout, d.H, d.W},
+                             src_feat.options().memory_format(nhwc ? at::MemoryFormat::ChannelsLast
+                                                                   : at::MemoryFormat::Contiguous));
   if (d.N == 0 || d.H * d.W == 0 || d.Cout == 0) return out;
   if (d.Hs * d.Ws == 0 || d.C == 0) {  // nothing to sample: only the bias
     out.zero_();
@@ -105,12 +111,12 @@ at::Tensor epipolar_deform_conv_forward(const at::Tensor& src_feat, const at::Te
   const at::ScalarType acc = acc_dtype(src_feat.scalar_type());
   const at::Tensor hyp = inv_depth.to(acc).reshape({d.N, d.H * d.W}).contiguous();
   const at::Tensor cams = epipolar_cameras(K_ref_inv, K_src, R, t, acc);
-  const at::Tensor src = src_feat.contiguous();
+  const at::Tensor src = nhwc ? src_feat : src_feat.contiguous();
   const at::Tensor w = weight.contiguous();
   const at::Tensor b = has_bias ? bias->contiguous() : at::Tensor();
   if (src.is_cuda()) {
 #ifdef IBMVS_WITH_CUDA
-    epipolar_conv_forward_cuda(src, hyp, cams, w, b, out);
+    epipolar_conv_forward_cuda(src, hyp, cams, w, b, out, nhwc);
 #else
     TORCH_CHECK(false, "epipolar_deform_conv: the ibmvs extension was built without CUDA support");
 #endif

@@ -51,7 +51,8 @@ from ibmvs import __version__, ops
 from ibmvs.errors import InputError
 from ibmvs.eval.depth import DEFAULT_THRESHOLDS, depth_metrics, threshold_label
 from ibmvs.geometry import camera_center, relative_pose, transform
-from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, ViewCameras, estimate_depth, load_model
+from ibmvs.model import (DEFAULT_WEIGHTS, IBMVS, ViewCameras, auto_source_chunk, estimate_depth, load_model,
+                         use_channels_last)
 
 #: ``record_function`` ranges of the model, in the order they are reported.
 STAGES = ("fpn", "dnet0", "dnet1", "dnet2", "wnet0", "wnet1", "wnet2", "sampling", "update")
@@ -114,8 +115,13 @@ class BenchConfig:
     cudnn_benchmark: bool = True
     """Set ``torch.backends.cudnn.benchmark`` (autotuned convolutions; shapes are fixed per run)."""
 
-    channels_last: bool = False
-    """Run the network with channels-last (NHWC) weights and inputs."""
+    channels_last: bool | None = None
+    """Run the network with channels-last (NHWC) weights and inputs; None = as ``reconstruct``
+    does (:func:`ibmvs.model.use_channels_last`: on CUDA)."""
+
+    source_chunk: int | None = None
+    """Sources per D-Net/W-Net batch (:attr:`IBMVS.source_chunk`, 0 = all); None = as
+    ``reconstruct`` does (:func:`ibmvs.model.auto_source_chunk`)."""
 
     profile: bool = True
     """Profile one extra view for the per-stage breakdown."""
@@ -146,6 +152,8 @@ class BenchConfig:
             raise InputError(f"--scene must be room or object, got {self.scene_kind!r}")
         if not 0 <= self.seed < 2**63:
             raise InputError(f"--seed must be in [0, 2^63), got {self.seed}")
+        if self.source_chunk is not None and self.source_chunk < 0:
+            raise InputError(f"--source-chunk must be >= 0, got {self.source_chunk}")
         return self
 
     def to_dict(self) -> dict:
@@ -323,20 +331,31 @@ def _autocast(device: torch.device, dtype: str):
     return contextlib.nullcontext()
 
 
+def resolve_levers(cfg: BenchConfig, device: torch.device) -> dict:
+    """The memory format and source chunk the run uses (``None`` settings resolved as ``reconstruct`` does)."""
+    W, H = cfg.resolution
+    channels_last = use_channels_last(device) if cfg.channels_last is None else cfg.channels_last
+    chunk = auto_source_chunk(H, W, cfg.sources) if cfg.source_chunk is None else cfg.source_chunk
+    return {"cudnn_benchmark": cfg.cudnn_benchmark, "channels_last": bool(channels_last), "source_chunk": int(chunk)}
+
+
 @contextlib.contextmanager
-def _settings(cfg: BenchConfig, model: IBMVS):
-    """Backend, cudnn.benchmark and memory format for the run; restored afterwards."""
-    old_backend, old_bench = ops.get_backend(), torch.backends.cudnn.benchmark
+def _settings(cfg: BenchConfig, model: IBMVS, device: torch.device):
+    """Backend, cudnn.benchmark, memory format and source chunk for the run; restored afterwards."""
+    levers = resolve_levers(cfg, device)
+    old_backend, old_bench, old_chunk = ops.get_backend(), torch.backends.cudnn.benchmark, model.source_chunk
     ops.set_backend(cfg.backend)
     torch.backends.cudnn.benchmark = cfg.cudnn_benchmark
-    if cfg.channels_last:
+    model.source_chunk = levers["source_chunk"]
+    if levers["channels_last"]:
         model.to(memory_format=torch.channels_last)
     try:
         yield
     finally:
         ops.set_backend(old_backend)
         torch.backends.cudnn.benchmark = old_bench
-        if cfg.channels_last:
+        model.source_chunk = old_chunk
+        if levers["channels_last"]:
             model.to(memory_format=torch.contiguous_format)
 
 
@@ -469,13 +488,13 @@ class _ViewRunner:
 
     def __init__(self, cfg: BenchConfig, scene: BenchScene, model: IBMVS, device: torch.device):
         self.cfg, self.scene, self.model, self.device = cfg, scene, model, device
-        self.memfmt = torch.channels_last if cfg.channels_last else torch.contiguous_format
+        self.memfmt = torch.channels_last if resolve_levers(cfg, device)["channels_last"] else torch.contiguous_format
 
     def inputs(self, r: int) -> tuple:
         """Arguments of :func:`estimate_depth` for reference ``r``, on the device."""
         sc, dev, src = self.scene, self.device, self.scene.sources[r][: self.cfg.sources]
         ref_img = sc.images[r][None].to(dev).contiguous(memory_format=self.memfmt)  # [1, 3, H, W]
-        src_img = sc.images[src][None].to(dev)  # [1, S, 3, H, W]
+        src_img = sc.images[src][None].to(dev)  # [1, S, 3, H, W] (concatenated with ref_img: its format wins)
         R, t = relative_pose(sc.R[r].double(), sc.t[r].double(), sc.R[src].double(), sc.t[src].double())
         cams = ViewCameras(sc.K[r][None].to(dev), sc.K[src][None].to(dev), R[None].float().to(dev), t[None].float().to(dev))
         d_lo, d_hi = sc.depth_ranges[r]
@@ -560,7 +579,7 @@ def run_bench_detailed(cfg: BenchConfig, scene: BenchScene | None = None, model:
     warm, timed, prof_ref = _view_schedule(cfg)
     runner = _ViewRunner(cfg, scene, model, device)
     ctx = torch.cuda.device(device) if device.type == "cuda" else contextlib.nullcontext()
-    with ctx, _settings(cfg, model):
+    with ctx, _settings(cfg, model, device):
         backend = ops.resolved_backend(cfg.backend)
         log(f"bench: {cfg.resolution[0]}x{cfg.resolution[1]}, S={cfg.sources}, T={cfg.iters}, {cfg.dtype}, "
             f"backend {backend}, device {device}; {len(warm)} warm-up + {len(timed)} timed views")
@@ -623,7 +642,7 @@ def _report(cfg, scene, device, backend, weights_info, warnings, schedule, views
         "stages_note": "dnet{l} includes sampling; device_ms sums the kernels launched inside the range",
         "fusion": fusion,
         "accuracy": accuracy,
-        "levers": {"cudnn_benchmark": cfg.cudnn_benchmark, "channels_last": cfg.channels_last},
+        "levers": resolve_levers(cfg, device),
     }
 
 

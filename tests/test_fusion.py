@@ -489,6 +489,7 @@ def test_bad_inputs_are_rejected(scene):
         check_geometric_consistency(d, Ks, Rs, ts, nb, FusionConfig(min_consistent_views=0))
 
 
+@pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 def test_cuda_matches_cpu(scene):
     cfg = FusionConfig(min_consistent_views=2)

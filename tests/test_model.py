@@ -106,6 +106,63 @@ def test_batch_of_references_matches_single():
     torch.testing.assert_close(both.depth[1:], one.depth, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("B,chunk", [(1, 1), (1, 2), (2, 3), (2, 1)])
+def test_source_chunks_give_the_same_decisions(one_cpu_thread, B, chunk):
+    """IBMVS.source_chunk only splits the sources into batches: masks, W-Net outputs and depth unchanged."""
+    torch.manual_seed(2)
+    model = IBMVS(ModelConfig(fusion="wnet")).eval()
+    S = 3
+    K, ref, srcs = small_rig(S, 32, 48)
+    cams = rig_cameras(K, ref, srcs)
+    cams = ViewCameras(*(x.expand(B, *x.shape[1:]).contiguous() for x in (cams.K_ref, cams.K_src, cams.R, cams.t)))
+    imgs, src = torch.rand(B, 3, 32, 48), torch.rand(B, S, 3, 32, 48)
+    d_lo, d_hi = torch.tensor([1.0, 1.5])[:B], torch.tensor([4.0, 5.0])[:B]
+    outs = {}
+    for c in (0, chunk):
+        model.source_chunk = c
+        outs[c] = estimate_depth(model, imgs, src, cams, d_lo, d_hi, 3, return_history=True)
+    a, b = outs[0], outs[chunk]
+    for it_a, it_b in zip(a.history, b.history):
+        for la, lb in zip(it_a.levels, it_b.levels):
+            assert lb.masks.shape == la.masks.shape == (B, S, *la.masks.shape[-2:])
+            torch.testing.assert_close(lb.masks, la.masks, rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(lb.weights_logit, la.weights_logit, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(b.depth, a.depth, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(b.confidence, a.confidence, rtol=1e-5, atol=1e-6)
+
+
+def test_source_chunk_is_ignored_when_training():
+    """With gradients the sources always run in one batch (chunks would change nothing but memory bookkeeping)."""
+    torch.manual_seed(3)
+    model = IBMVS().train()
+    model.source_chunk = 1
+    K, ref, srcs = small_rig(2, 32, 32)
+    feats = model.encode(torch.rand(3, 3, 32, 32))
+    from ibmvs.model import Features
+
+    ctx = model.prepare(Features([x[:1] for x in feats.levels]), Features([x[1:] for x in feats.levels]),
+                        rig_cameras(K, ref, srcs))
+    calls = []
+    hook = model.dnets[2].register_forward_hook(lambda m, inp, out: calls.append(out[0].shape[0]))
+    try:
+        model.decide(ctx, torch.full((1, 1, 32, 32), 0.5))
+        with torch.no_grad():
+            model.decide(ctx, torch.full((1, 1, 32, 32), 0.5))
+    finally:
+        hook.remove()
+    assert calls == [2, 1, 1]
+
+
+def test_auto_source_chunk():
+    from ibmvs.model import auto_source_chunk
+
+    assert auto_source_chunk(1312, 1984, 4) == 1  # the paper's ETH3D high-res setting
+    assert auto_source_chunk(864, 1152, 4) == 2
+    assert auto_source_chunk(512, 928, 4) == 4
+    assert auto_source_chunk(480, 640, 2) == 2  # never more than the sources
+    assert auto_source_chunk(8192, 8192, 4) == 1  # never fewer than one
+
+
 # ------------------------------------------------------------------- update rule and its sign
 def oracle_decide(gt_inv_depth):
     """A perfect D-Net (B = 1 where the true depth is in front of the hypothesis) and W = 1."""

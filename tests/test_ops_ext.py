@@ -407,6 +407,50 @@ def test_cuda_deform_conv_matches_reference(ext, dtype, tol, shape):
         assert_close_scaled(g_ext[name], g_ref[name], tol * (4 if name != "src_feat" else 1), f"grad {name} {dtype}")
 
 
+def _channels_last(x: torch.Tensor, misalign: bool = False) -> torch.Tensor:
+    """``x`` in channels-last memory; ``misalign`` puts it one element past an aligned address."""
+    if not misalign:
+        return x.contiguous(memory_format=torch.channels_last)
+    N, C, H, W = x.shape
+    buf = torch.empty(x.numel() + 1, dtype=x.dtype, device=x.device)
+    y = buf.as_strided(x.shape, (H * W * C, 1, W * C, C), storage_offset=1)
+    y.copy_(x)
+    assert y.is_contiguous(memory_format=torch.channels_last) and y.data_ptr() % 16 != 0
+    return y
+
+
+@cuda
+@pytest.mark.gpu
+@pytest.mark.parametrize("dtype,tol", [(torch.float32, 2e-4), (torch.bfloat16, 3e-2), (torch.float16, 4e-3),
+                                       (torch.float64, 1e-10)])
+@pytest.mark.parametrize("shape,misalign", [
+    (dict(N=2, C=8, Hs=24, Ws=32, H=16, W=20, Cout=8), False),  # 16-byte vector loads
+    (dict(N=2, C=8, Hs=24, Ws=32, H=16, W=20, Cout=8), True),  # misaligned: element loads
+    (dict(N=3, C=5, Hs=41, Ws=29, H=37, W=53, Cout=7), False),  # C not a multiple of the vector
+    (dict(N=2, C=32, Hs=19, Ws=23, H=17, W=21, Cout=40), False),  # two output tiles
+])
+def test_cuda_deform_conv_channels_last(ext, dtype, tol, shape, misalign):
+    """Channels-last features take the NHWC kernel (output channels-last too), same values and gradients."""
+    if not _cuda_ok():
+        pytest.skip("the extension has no CUDA kernels")
+    case64 = make_case(**shape, seed=11)
+    case = _to(case64, "cuda", dtype)
+    exact = {k: (None if v is None else v.detach().cpu().double()) for k, v in case.items()}
+    cl = dict(case, src_feat=_channels_last(case["src_feat"], misalign))
+    assert not cl["src_feat"].is_contiguous()
+    cot = torch.randn((shape["N"], shape["Cout"], shape["H"], shape["W"]), dtype=torch.float64).to(dtype).double()
+    out_ref, g_ref, _ = run_conv(ref.epipolar_deform_conv, exact, cot)
+    out_direct = ext.epipolar_deform_conv(**cl)  # the (mis)aligned tensor itself: run_conv clones
+    assert out_direct.is_contiguous(memory_format=torch.channels_last)
+    assert_close_scaled(out_direct, out_ref, tol, f"forward channels-last {dtype}")
+    assert_close_scaled(out_direct, ext.epipolar_deform_conv(**case), tol, f"channels-last vs NCHW kernel {dtype}")
+    out_ext, g_ext, _ = run_conv(ext.epipolar_deform_conv, cl, cot)
+    assert_close_scaled(out_ext, out_ref, tol, f"forward channels-last (aligned copy) {dtype}")
+    for name in g_ref:
+        assert_close_scaled(g_ext[name], g_ref[name], tol * (4 if name != "src_feat" else 1),
+                            f"grad {name} channels-last {dtype}")
+
+
 @cuda
 @pytest.mark.gpu
 def test_cuda_deform_conv_noncontiguous_and_float64(ext):
@@ -459,10 +503,22 @@ def _look_at(center, target):
     return R, -R @ center
 
 
-@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=[cuda, pytest.mark.gpu])])
-def test_model_backend_ext_matches_torch(ext, device):
+@pytest.mark.parametrize("device,fast", [("cpu", False), pytest.param("cuda", False, marks=[cuda, pytest.mark.gpu]),
+                                         pytest.param("cuda", True, marks=[cuda, pytest.mark.gpu])])
+def test_model_backend_ext_matches_torch(ext, device, fast):
+    """ext vs torch on a full forward pass; ``fast``: the ext run as reconstruct runs it on a GPU
+    (channels-last network and features, so the NHWC kernel, and one source per batch)."""
     if device == "cuda" and not _cuda_ok():
         pytest.skip("the extension has no CUDA kernels")
+    tf32 = torch.backends.cudnn.allow_tf32
+    torch.backends.cudnn.allow_tf32 = False  # the two runs' convolutions may use different algorithms
+    try:
+        _compare_model_backends(device, fast)
+    finally:
+        torch.backends.cudnn.allow_tf32 = tf32
+
+
+def _compare_model_backends(device, fast):
     model_mod = pytest.importorskip("ibmvs.model")
     if not hasattr(model_mod, "IBMVS") or not hasattr(model_mod, "ViewCameras"):
         pytest.skip("ibmvs.model.IBMVS is not available yet")
@@ -482,6 +538,10 @@ def test_model_backend_ext_matches_torch(ext, device):
         outs = {}
         for backend in ("torch", "ext"):
             ops.set_backend(backend)
+            if backend == "ext" and fast:
+                model.to(memory_format=torch.channels_last)
+                model.source_chunk = 1
+                ref_img = ref_img.contiguous(memory_format=torch.channels_last)
             with torch.no_grad():
                 outs[backend] = model(*(x.to(device) for x in (ref_img, src_img)), cams.to(device),
                                       d_min.to(device), d_max.to(device), return_history=True)

@@ -308,6 +308,25 @@ def test_demo_runs_end_to_end_and_reports_scores(random_weights, tmp_path):
     assert (tmp_path / "demo" / "scene" / "gt" / "points.ply").is_file()
 
 
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_reconstruct_matches_cpu(tiny_scene, random_weights, tmp_path):
+    """On a GPU (channels-last network, compiled or pure-PyTorch ops, TF32 convolutions) the depth
+    maps agree with the CPU run up to float rounding."""
+    maps = {}
+    for dev in ("cpu", "cuda"):
+        out = tmp_path / dev / "cloud.ply"
+        args = reconstruct_args(tiny_scene, out, random_weights)
+        args[args.index("--device") + 1] = dev
+        code, log = run_cli(args)
+        assert code == 0, log
+        ws = out.parent / "cloud_workspace" / "stereo" / "depth_maps"
+        maps[dev] = {p.name: read_dense_map(p) for p in ws.glob("*.photometric.bin")}
+    assert maps["cpu"].keys() == maps["cuda"].keys() and maps["cpu"]
+    rel = np.concatenate([np.abs(maps["cuda"][k] / maps["cpu"][k] - 1).ravel() for k in maps["cpu"]])
+    assert np.median(rel) < 1e-3 and np.quantile(rel, 0.99) < 0.02, (np.median(rel), np.quantile(rel, 0.99))
+
+
 def test_memory_estimate_lowers_the_resolution_or_stops(tiny_scene, random_weights, tmp_path, monkeypatch):
     import ibmvs.reconstruct.pipeline as pipeline
     from ibmvs.reconstruct.depth_stage import estimate_view_bytes

@@ -354,6 +354,21 @@ def test_init_loads_the_previous_stage(tmp_path):
         assert torch.equal(t2.model.state_dict()[k], v)
 
 
+def test_stage3_weights_infer_with_the_fusion_they_were_trained_for(tmp_path):
+    """A stage-3 run from a mean-fusion checkpoint produces weights that infer with the W-Net."""
+    from ibmvs.model import save_checkpoint
+
+    save_checkpoint(tmp_path / "s2.pt", IBMVS(ModelConfig(features=(8, 4, 2), fusion="mean")), step=1)
+    data = ListDataset([tiny_sample(2)])
+    cfg3 = _trainer_cfg(stage=3, max_steps=1, num_sources=2, init=str(tmp_path / "s2.pt"))
+    assert cfg3.fusion == "wnet"
+    Trainer(cfg3, tmp_path / "s3", progress=False, log=lambda m: None, dataset=data).run()
+    assert load_model(tmp_path / "s3" / "final.pt").cfg.fusion == "wnet"
+    cfg2 = _trainer_cfg(stage=2, max_steps=1, init=str(tmp_path / "s2.pt"))
+    Trainer(cfg2, tmp_path / "s2", progress=False, log=lambda m: None, dataset=data).run()
+    assert load_model(tmp_path / "s2" / "final.pt").cfg.fusion == "mean"  # stages 1-2 leave it alone
+
+
 # ------------------------------------------------------------------------------------ CLI
 def test_cli_train_writes_the_run_folder(tmp_path):
     from ibmvs_cli.main import cli

@@ -22,6 +22,23 @@ def pad_to_multiple(images: torch.Tensor, multiple: int, size: tuple[int, int] |
     return x.reshape(*lead, *x.shape[-3:])
 
 
+#: Pixels times sources that one D-Net/W-Net batch holds at most under automatic chunking
+#: (:attr:`IBMVS.source_chunk`): 2^21, i.e. all four sources up to 0.5 Mpx, two up to 1 Mpx, one
+#: per batch from 2 Mpx on (the paper's 1984x1312 setting).
+SOURCE_CHUNK_PIXELS = 1 << 21
+
+
+def auto_source_chunk(height: int, width: int, sources: int) -> int:
+    """Sources per batch for an ``height x width`` view with ``sources`` sources (>= 1, <= sources)."""
+    return max(1, min(sources, SOURCE_CHUNK_PIXELS // max(height * width, 1)))
+
+
+def use_channels_last(device: torch.device) -> bool:
+    """Whether inference on ``device`` runs channels-last (NHWC): on CUDA, where cuDNN and the
+    NHWC deformable-convolution kernel are faster with it; not on the CPU."""
+    return torch.device(device).type == "cuda"
+
+
 @torch.inference_mode()
 def estimate_depth(model: IBMVS, ref_image: torch.Tensor, src_images: torch.Tensor, cams: ViewCameras,
                    depth_min: torch.Tensor, depth_max: torch.Tensor, iterations: int | None = None,
@@ -49,4 +66,5 @@ def estimate_depth(model: IBMVS, ref_image: torch.Tensor, src_images: torch.Tens
     return out
 
 
-__all__ = ["estimate_depth", "pad_to_multiple", "Features", "ViewCameras"]
+__all__ = ["SOURCE_CHUNK_PIXELS", "auto_source_chunk", "estimate_depth", "pad_to_multiple", "use_channels_last",
+           "Features", "ViewCameras"]

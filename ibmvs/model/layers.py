@@ -27,6 +27,13 @@ class UpConvLReLU(nn.Sequential):
         super().__init__(nn.ConvTranspose2d(cin, cout, 4, 2, padding=1, bias=False), nn.LeakyReLU(slope, inplace=True))
 
 
+def select_sources(x: torch.Tensor, B: int, S: int, s0: int, s1: int) -> torch.Tensor:
+    """Rows ``b S + s`` for ``s0 <= s < s1`` of a reference-major ``[B*S, ...]`` tensor (a view for B = 1)."""
+    if (s0, s1) == (0, S):
+        return x
+    return x.unflatten(0, (B, S))[:, s0:s1].flatten(0, 1)
+
+
 @dataclass
 class EpipolarCameras:
     """Per-pair cameras of the epipolar sampling at one pixel grid (``N`` = batch x sources).
@@ -45,6 +52,12 @@ class EpipolarCameras:
         """Cameras for both images resized by ``scale`` (exact under the corner convention)."""
         K_ref_s = scale_intrinsics(K_ref, scale)
         return cls(torch.linalg.inv(K_ref_s), scale_intrinsics(K_src, scale), R, t)
+
+    def select(self, B: int, S: int, s0: int, s1: int) -> "EpipolarCameras":
+        """The pairs of sources ``s0 <= s < s1`` (``N = B S`` pairs, reference-major)."""
+        if (s0, s1) == (0, S):
+            return self
+        return EpipolarCameras(*(select_sources(x, B, S, s0, s1) for x in (self.K_ref_inv, self.K_src, self.R, self.t)))
 
 
 class EpipolarDeformConv(nn.Module):

@@ -12,7 +12,7 @@ from ibmvs.geometry import inverse_depth_range
 from ibmvs.model.config import ModelConfig
 from ibmvs.model.dnet import DNet, downscale_pyramid
 from ibmvs.model.fpn import FeaturePyramid
-from ibmvs.model.layers import EpipolarCameras
+from ibmvs.model.layers import EpipolarCameras, select_sources
 from ibmvs.model.wnet import WNet
 
 NUM_LEVELS = 3  # quarter, half, full resolution (l = 0, 1, 2)
@@ -62,9 +62,14 @@ class Context:
     B: int
     S: int
     size: tuple[int, int]  # (H, W) of the full-resolution grid
-    ref_terms: list[list[torch.Tensor]]  # per level: Conv1, Conv3, Conv6 repeated per source [B*S, ...]
-    src_pyramids: list[list[torch.Tensor]]  # per level: source features at the 3 internal grids
-    cams: list[EpipolarCameras]  # per downscale exponent e = 0..4 (grid of size / 2^e)
+    ref_terms: list[list[torch.Tensor]]  # per level: Conv1, Conv3, Conv6 of the references [B, ...]
+    src_pyramids: list[list[torch.Tensor]]  # per level: source features at the 3 internal grids [B*S, ...]
+    cams: list[EpipolarCameras]  # per downscale exponent e = 0..4 (grid of size / 2^e), [B*S, ...]
+
+
+def repeat_per_source(x: torch.Tensor, n: int) -> torch.Tensor:
+    """``[B, ...] -> [B*n, ...]``, each reference repeated for its ``n`` sources."""
+    return x if n == 1 else x.repeat_interleave(n, 0)
 
 
 @dataclass
@@ -107,10 +112,17 @@ def decisiveness(level: LevelOutput, fusion: str) -> torch.Tensor:
 
 
 class IBMVS(nn.Module):
-    """The IB-MVS network. See :meth:`infer` for the algorithm."""
+    """The IB-MVS network. See :meth:`infer` for the algorithm.
+
+    ``source_chunk`` (a run-time setting, not a weight): when no gradient is needed, the D-Nets
+    and W-Nets see at most this many sources at once (0 = all ``S``). The decisions are the same;
+    fewer sources per batch lower a view's peak memory (the activations scale with it) at the
+    cost of more, smaller kernel launches. See :func:`ibmvs.model.inference.auto_source_chunk`.
+    """
 
     def __init__(self, cfg: ModelConfig | None = None):
         super().__init__()
+        self.source_chunk = 0
         self.cfg = (cfg or ModelConfig()).validate()
         F = self.cfg.features
         slope = self.cfg.leaky_slope
@@ -146,8 +158,7 @@ class IBMVS(nn.Module):
             grid_cams = [EpipolarCameras.at_scale(K_ref, K_src, R, t, 0.5**e) for e in range(NUM_LEVELS + 2)]
         ref_terms, src_pyramids = [], []
         for l, dnet in enumerate(self.dnets):
-            terms = dnet.reference_terms(downscale_pyramid(ref.levels[l]))
-            ref_terms.append([x.repeat_interleave(S, 0) for x in terms])
+            ref_terms.append(dnet.reference_terms(downscale_pyramid(ref.levels[l])))
             src_pyramids.append(downscale_pyramid(src.levels[l]))
         return Context(B, S, (H, W), ref_terms, src_pyramids, grid_cams)
 
@@ -156,19 +167,33 @@ class IBMVS(nn.Module):
         """D-Net and W-Net at the three levels for hypothesis ``inv_depth [B, 1, H, W]``.
 
         Returns per level ``l`` (quarter, half, full) the masks ``B_s`` and W-Net outputs
-        ``w_s``, each ``[B, S, H / 2^(2-l), W / 2^(2-l)]``.
+        ``w_s``, each ``[B, S, H / 2^(2-l), W / 2^(2-l)]``. The sources are independent here, so
+        without gradients they run in chunks of :attr:`source_chunk`.
         """
-        B, S = ctx.B, ctx.S
-        h = downscale_pyramid(inv_depth.detach().float().repeat_interleave(S, 0), NUM_LEVELS + 2)
+        S = ctx.S
+        chunk = S if self.source_chunk <= 0 or torch.is_grad_enabled() else min(self.source_chunk, S)
+        parts = [self._decide_sources(ctx, inv_depth, s0, min(s0 + chunk, S)) for s0 in range(0, S, chunk)]
+        if len(parts) == 1:
+            return parts[0]
+        return [LevelOutput(torch.cat([p[l].masks for p in parts], 1), torch.cat([p[l].weights_logit for p in parts], 1))
+                for l in range(NUM_LEVELS)]
+
+    def _decide_sources(self, ctx: Context, inv_depth: torch.Tensor, s0: int, s1: int) -> list[LevelOutput]:
+        """:meth:`decide` for the sources ``s0 <= s < s1`` only."""
+        B, S, n = ctx.B, ctx.S, s1 - s0
+        h = downscale_pyramid(repeat_per_source(inv_depth.detach().float(), n), NUM_LEVELS + 2)
+        cams = [c.select(B, S, s0, s1) for c in ctx.cams]
         out, fo_d, fo_w = [], None, None
         for l in range(NUM_LEVELS):
             e = NUM_LEVELS - 1 - l  # downscale exponent of this level's full grid
+            ref_terms = [repeat_per_source(x, n) for x in ctx.ref_terms[l]]
+            src = [select_sources(x, B, S, s0, s1) for x in ctx.src_pyramids[l]]
             with record_function(f"ibmvs.dnet{l}"):
-                mask, fo_d = self.dnets[l](ctx.ref_terms[l], ctx.src_pyramids[l], h[e:e + 3], ctx.cams[e:e + 3], fo_d)
+                mask, fo_d = self.dnets[l](ref_terms, src, h[e:e + 3], cams[e:e + 3], fo_d)
             with record_function(f"ibmvs.wnet{l}"):
                 w, fo_w = self.wnets[l](ops.entropy(mask, self.cfg.entropy_eps).to(mask.dtype), fo_w)
             hl, wl = mask.shape[-2:]
-            out.append(LevelOutput(mask.view(B, S, hl, wl), w.view(B, S, hl, wl)))
+            out.append(LevelOutput(mask.view(B, n, hl, wl), w.view(B, n, hl, wl)))
         return out
 
     # ------------------------------------------------------------------ the algorithm

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from ibmvs.geometry import relative_pose
-from ibmvs.model import IBMVS, Features, ViewCameras, pad_to_multiple
+from ibmvs.model import IBMVS, Features, ViewCameras, auto_source_chunk, pad_to_multiple, use_channels_last
 from ibmvs.reconstruct.views import WorkView
 
 #: Peak bytes per (padded) pixel and source view of one view's inference, and per pixel for the
@@ -21,10 +21,15 @@ BYTES_PER_PIXEL_REF = 400
 
 
 def estimate_view_bytes(width: int, height: int, num_src: int, dtype: str, cached_images: int) -> int:
-    """Rough peak memory of one view's depth estimation at ``width x height`` (padded)."""
+    """Rough peak memory of one view's depth estimation at ``width x height`` (padded).
+
+    The activations scale with the sources that run at once (:func:`auto_source_chunk`, as
+    :meth:`DepthEstimator.estimate` sets it), the cached features with the images.
+    """
     px = width * height
     feature_bytes = px * (8 + 16 / 4 + 32 / 16) * (4 if dtype == "float32" else 2)
-    return int(px * (num_src * BYTES_PER_PIXEL_SOURCE[dtype] + BYTES_PER_PIXEL_REF) + cached_images * feature_bytes)
+    at_once = auto_source_chunk(height, width, num_src)
+    return int(px * (at_once * BYTES_PER_PIXEL_SOURCE[dtype] + BYTES_PER_PIXEL_REF) + cached_images * feature_bytes)
 
 
 def available_bytes(device: torch.device) -> int:
@@ -51,6 +56,8 @@ class DepthEstimator:
         stride = model.cfg.stride
         self.padded = (max(-(-v.size[1] // stride) * stride for v in views),
                        max(-(-v.size[0] // stride) * stride for v in views))
+        self.memory_format = torch.channels_last if use_channels_last(device) else torch.contiguous_format
+        model.to(memory_format=self.memory_format)
         self.cache: OrderedDict[int, Features] = OrderedDict()
         self.cache_size = max(cache_size, 1)
         self.images: dict[int, torch.Tensor] = {}
@@ -71,6 +78,7 @@ class DepthEstimator:
             self.cache.move_to_end(i)
             return self.cache[i]
         img = pad_to_multiple(self.image(i)[None], self.model.cfg.stride, self.padded).to(self.device)
+        img = img.contiguous(memory_format=self.memory_format)
         with torch.inference_mode(), self._autocast():
             feats = self.model.encode(img)
         self.cache[i] = feats
@@ -93,6 +101,7 @@ class DepthEstimator:
                            t[None].float().to(dev))
         ref_f = self.features(ref)
         src_f = Features.cat([self.features(s) for s in sources])
+        self.model.source_chunk = auto_source_chunk(*self.padded, len(sources))
         with self._autocast():
             out = self.model.infer(ref_f, src_f, cams, torch.tensor([depth_range[0]], device=dev),
                                    torch.tensor([depth_range[1]], device=dev), iters)

@@ -59,13 +59,19 @@ def resolve_device(name: str) -> torch.device:
 
 
 def build_model(cfg: TrainConfig) -> IBMVS:
-    """A fresh network (initialised from ``cfg.seed``) or the weights of ``cfg.init``, in train mode."""
+    """A fresh network (initialised from ``cfg.seed``) or the weights of ``cfg.init``, in train mode.
+
+    Stage 3 trains the W-Net for ``cfg.fusion``, so the network it produces infers with that
+    fusion, whatever the initial checkpoint said (e.g. ``mean`` after stage 2).
+    """
     if cfg.init:
         model = load_model(cfg.init)
     else:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(cfg.seed)
             model = IBMVS(ModelConfig.from_dict(dict(cfg.model)))
+    if cfg.stage == 3:
+        model.cfg.fusion = cfg.fusion
     return model.train()
 
 

@@ -61,29 +61,32 @@ def fscore(cloud: Path, scene: Path, rel_tol: float) -> float:
     return evaluate_cloud(recon, gt, [tol])["per_tolerance"][0]["f1"]
 
 
-def test_shipped_weights_reconstruct_better_than_untrained(tiny_scene, tmp_path):
+def test_shipped_weights_reconstruct_better_than_untrained(tmp_path_factory, tmp_path):
     """F-score at 2 % of the median depth: the shipped network must beat an untrained one.
 
-    Both run with the shipped weights' settings (mean fusion, S = 2, T = 8, ETH3D high-res
-    fusion preset) on the fixed 5-view scene. Measured on the development machine (CPU, torch
-    2.13): shipped 0.214, untrained (seed 0) 0.168; the threshold sits between them.
+    Both run with the shipped weights' settings (W-Net fusion, S = 2, T = 8, ETH3D high-res
+    fusion preset) on a fixed 5-view object scene at 192x144 (the shipped weights were trained at
+    320x256; at 96x72 they are no better than chance). Measured on the development machine (CPU,
+    torch 2.13): shipped 0.394, untrained (seed 0) 0.171, the earlier CPU-trained weights 0.327.
     """
     assert DEFAULT_WEIGHTS.is_file(), "the package must ship trained default weights"
+    scene = tmp_path_factory.mktemp("scene192")
+    write_colmap_scene(generate_scene(SynthConfig(kind="object", num_views=5, width=192, height=144, seed=424242)), scene)
     torch.manual_seed(0)
     untrained = tmp_path / "untrained.pt"
-    save_checkpoint(untrained, IBMVS(ModelConfig(fusion="mean")))
-    extra = ["--iters", "8", "--preset", "eth3d_high"]
-    code, out = run_cli(reconstruct_args(tiny_scene, tmp_path / "trained.ply", None, *extra))
+    save_checkpoint(untrained, IBMVS(ModelConfig(fusion="wnet")))
+    extra = ["--iters", "8", "--preset", "eth3d_high", "--max-size", "192"]
+    code, out = run_cli(reconstruct_args(scene, tmp_path / "trained.ply", None, *extra))
     assert code == 0, out
-    code, out = run_cli(reconstruct_args(tiny_scene, tmp_path / "untrained.ply", untrained, *extra))
+    code, out = run_cli(reconstruct_args(scene, tmp_path / "untrained.ply", untrained, *extra))
     assert code == 0, out
-    f_trained = fscore(tmp_path / "trained.ply", tiny_scene, 0.02)
-    f_untrained = fscore(tmp_path / "untrained.ply", tiny_scene, 0.02)
+    f_trained = fscore(tmp_path / "trained.ply", scene, 0.02)
+    f_untrained = fscore(tmp_path / "untrained.ply", scene, 0.02)
     assert f_trained >= F_SCORE_THRESHOLD > f_untrained, (f_trained, f_untrained)
 
 
-#: Between the measured F-scores of the shipped (0.214) and an untrained (0.168) network.
-F_SCORE_THRESHOLD = 0.19
+#: Between the measured F-scores of the shipped (0.394) and an untrained (0.171) network.
+F_SCORE_THRESHOLD = 0.30
 
 
 # --------------------------------------------------------------------------- outputs

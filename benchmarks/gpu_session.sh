@@ -88,12 +88,12 @@ fi
 [ -n "$BG" ] && wait $BG
 if has opsbench; then
   stamp "opsbench"
-  timeout 150 python3 benchmarks/bench_ops.py --no-cpu --json "$LOG/ops_$CARD.json" > "$LOG/opsbench.log" 2>&1
+  timeout 150 python3 benchmarks/bench_ops.py --no-cpu --json "$LOG/ops_$CARD.json" ${OPS_ARGS:-} > "$LOG/opsbench.log" 2>&1
   stamp "opsbench: done"; pack
 fi
 if has bench; then
   stamp "bench"
-  timeout $(( ${BENCH_MIN:-5} * 60 + 60 )) python3 benchmarks/bench_depth.py --out "$LOG" --max-minutes ${BENCH_MIN:-5} \
+  timeout $(( ${BENCH_MIN:-5} * 60 + 60 )) python3 benchmarks/bench_depth.py --out "$LOG" --max-minutes ${BENCH_MIN:-5} ${BENCH_ARGS:-} \
       > "$LOG/bench.log" 2>&1
   stamp "bench: done"; pack
 fi

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import statistics
 import sys
@@ -138,7 +139,8 @@ def bench_conv(rows, device, dtype, N, C, Cout, H, W, reps, warmup, with_referen
     flops_f, bytes_f, flops_b, bytes_b = conv_counts(N, C, Cout, H, W, H, W, elt)
     impls = [("ext", _ext.epipolar_deform_conv)] + ([("torch", ref.epipolar_deform_conv)] if with_reference else [])
     results = {}
-    if device.type == "cuda":  # the channels-last kernel (what inference uses on a GPU), forward only
+    if device.type == "cuda":  # the channels-last (NHWC) kernel, forward only (opt-in: IBMVS_NHWC_KERNEL)
+        os.environ["IBMVS_NHWC_KERNEL"] = "1"
         nhwc = dict(inp, src_feat=inp["src_feat"].contiguous(memory_format=torch.channels_last))
         with torch.no_grad():
             fwd = lambda: _ext.epipolar_deform_conv(**nhwc)  # noqa: E731

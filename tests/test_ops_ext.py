@@ -429,10 +429,11 @@ def _channels_last(x: torch.Tensor, misalign: bool = False) -> torch.Tensor:
     (dict(N=3, C=5, Hs=41, Ws=29, H=37, W=53, Cout=7), False),  # C not a multiple of the vector
     (dict(N=2, C=32, Hs=19, Ws=23, H=17, W=21, Cout=40), False),  # two output tiles
 ])
-def test_cuda_deform_conv_channels_last(ext, dtype, tol, shape, misalign):
+def test_cuda_deform_conv_channels_last(ext, dtype, tol, shape, misalign, monkeypatch):
     """Channels-last features take the NHWC kernel (output channels-last too), same values and gradients."""
     if not _cuda_ok():
         pytest.skip("the extension has no CUDA kernels")
+    monkeypatch.setenv("IBMVS_NHWC_KERNEL", "1")
     case64 = make_case(**shape, seed=11)
     case = _to(case64, "cuda", dtype)
     exact = {k: (None if v is None else v.detach().cpu().double()) for k, v in case.items()}
@@ -503,13 +504,17 @@ def _look_at(center, target):
     return R, -R @ center
 
 
-@pytest.mark.parametrize("device,fast", [("cpu", False), pytest.param("cuda", False, marks=[cuda, pytest.mark.gpu]),
-                                         pytest.param("cuda", True, marks=[cuda, pytest.mark.gpu])])
-def test_model_backend_ext_matches_torch(ext, device, fast):
+@pytest.mark.parametrize("device,fast,nhwc", [
+    ("cpu", False, False), pytest.param("cuda", False, False, marks=[cuda, pytest.mark.gpu]),
+    pytest.param("cuda", True, False, marks=[cuda, pytest.mark.gpu]),
+    pytest.param("cuda", True, True, marks=[cuda, pytest.mark.gpu])])
+def test_model_backend_ext_matches_torch(ext, device, fast, nhwc, monkeypatch):
     """ext vs torch on a full forward pass; ``fast``: the ext run as reconstruct runs it on a GPU
     (channels-last network and features, so the NHWC kernel, and one source per batch)."""
     if device == "cuda" and not _cuda_ok():
         pytest.skip("the extension has no CUDA kernels")
+    if nhwc:
+        monkeypatch.setenv("IBMVS_NHWC_KERNEL", "1")
     tf32 = torch.backends.cudnn.allow_tf32
     torch.backends.cudnn.allow_tf32 = False  # the two runs' convolutions may use different algorithms
     try:

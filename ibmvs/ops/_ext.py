@@ -13,7 +13,8 @@ The kernels live in ``csrc/`` at the repository root. They are loaded lazily, on
 
 Environment switches: ``IBMVS_NO_JIT=1`` skips step 2; ``IBMVS_FORCE_CUDA=1`` builds the CUDA
 kernels in step 2 even without a visible GPU; ``IBMVS_NO_CUDA=1`` builds them never;
-``IBMVS_JIT_VERBOSE=1`` shows the compiler's output.
+``IBMVS_JIT_VERBOSE=1`` shows the compiler's output; ``IBMVS_NHWC_KERNEL=1`` sends channels-last
+CUDA features to the NHWC forward kernel (see :func:`nhwc_kernel_enabled`).
 
 Every op checks shapes, dtypes and devices in Python first (``ValueError`` for shapes and
 devices, ``TypeError`` for dtypes, one line each) and then runs the kernels; the deformable
@@ -300,6 +301,16 @@ class _EpipolarDeformConv(torch.autograd.Function):
         return grad_src, None, None, None, None, None, grad_w, grad_b
 
 
+def nhwc_kernel_enabled() -> bool:
+    """Whether channels-last CUDA features go to the NHWC forward kernel (``IBMVS_NHWC_KERNEL=1``).
+
+    Off by default: that kernel compiles (CI) and has GPU tests, but they have not yet run on a
+    GPU; until they have, channels-last features are made contiguous and take the NCHW kernel
+    that has been verified there.
+    """
+    return _env("IBMVS_NHWC_KERNEL")
+
+
 def epipolar_deform_conv(
     src_feat: torch.Tensor,
     inv_depth: torch.Tensor,
@@ -326,6 +337,8 @@ def epipolar_deform_conv(
         ``[N, Cout, H, W]`` in the dtype of ``src_feat``.
     """
     _check_conv(src_feat, inv_depth, K_ref_inv, K_src, R, t, weight, bias)
+    if src_feat.is_cuda and not nhwc_kernel_enabled():
+        src_feat = src_feat.contiguous()  # channels-last features go to the NCHW kernel (see nhwc_kernel_enabled)
     weight = weight.to(src_feat.dtype)
     bias = None if bias is None else bias.to(src_feat.dtype)
     geo = (x.detach() for x in (inv_depth, K_ref_inv, K_src, R, t))

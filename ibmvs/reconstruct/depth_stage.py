@@ -11,12 +11,12 @@ from ibmvs.geometry import relative_pose
 from ibmvs.model import IBMVS, Features, ViewCameras, auto_source_chunk, pad_to_multiple, use_channels_last
 from ibmvs.reconstruct.views import WorkView
 
-#: Peak bytes per (padded) pixel and source view of one view's inference, and per pixel for the
-#: reference-only part. From the layer widths: at the full-resolution level the widest live set is
-#: Conc6 (10 F at half resolution) plus the encoder skips Conv2/Conv5 and the decoder, about 110
-#: float32 channels per pixel and source, i.e. ~440 B; we budget 600 B (float32) to cover the
-#: allocator's slack. bfloat16 halves the activations.
-BYTES_PER_PIXEL_SOURCE = {"float32": 600, "bfloat16": 320}
+#: Peak bytes per (padded) pixel and source view of one view's inference (for the sources that
+#: run at once), and per pixel for the reference-only part. Calibrated on an H200 (torch 2.11,
+#: 2026-12-17, benchmarks/README.md): at 1984x1312 with S = 4 in one batch the peak allocation was
+#: 13.72 GB in float32 and 7.02 GB in bfloat16, i.e. 5271 and 2697 B per pixel; less 400 for the
+#: reference and the FPN features of five images (280 and 140 B), per source about 1150 and 540 B.
+BYTES_PER_PIXEL_SOURCE = {"float32": 1150, "bfloat16": 540}
 BYTES_PER_PIXEL_REF = 400
 
 

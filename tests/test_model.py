@@ -106,7 +106,7 @@ def test_batch_of_references_matches_single():
     torch.testing.assert_close(both.depth[1:], one.depth, rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("B,chunk", [(1, 1), (1, 2), (2, 3), (2, 1)])
+@pytest.mark.parametrize("B,chunk", [(1, 1), (1, 2), (2, 3), (2, 1), (2, 2)])  # S = 3: (., 2) has a shorter last chunk
 def test_source_chunks_give_the_same_decisions(one_cpu_thread, B, chunk):
     """IBMVS.source_chunk only splits the sources into batches: masks, W-Net outputs and depth unchanged."""
     torch.manual_seed(2)
@@ -132,22 +132,22 @@ def test_source_chunks_give_the_same_decisions(one_cpu_thread, B, chunk):
 
 
 def test_source_chunk_is_ignored_when_training():
-    """With gradients the sources always run in one batch (chunks would change nothing but memory bookkeeping)."""
+    """A context prepared with gradients runs all sources in one batch; without, in chunks."""
     torch.manual_seed(3)
     model = IBMVS().train()
     model.source_chunk = 1
     K, ref, srcs = small_rig(2, 32, 32)
-    feats = model.encode(torch.rand(3, 3, 32, 32))
     from ibmvs.model import Features
 
-    ctx = model.prepare(Features([x[:1] for x in feats.levels]), Features([x[1:] for x in feats.levels]),
-                        rig_cameras(K, ref, srcs))
     calls = []
     hook = model.dnets[2].register_forward_hook(lambda m, inp, out: calls.append(out[0].shape[0]))
     try:
-        model.decide(ctx, torch.full((1, 1, 32, 32), 0.5))
-        with torch.no_grad():
-            model.decide(ctx, torch.full((1, 1, 32, 32), 0.5))
+        for grad in (True, False):
+            with torch.set_grad_enabled(grad):
+                feats = model.encode(torch.rand(3, 3, 32, 32))
+                ctx = model.prepare(Features([x[:1] for x in feats.levels]), Features([x[1:] for x in feats.levels]),
+                                    rig_cameras(K, ref, srcs))
+                model.decide(ctx, torch.full((1, 1, 32, 32), 0.5))
     finally:
         hook.remove()
     assert calls == [2, 1, 1]

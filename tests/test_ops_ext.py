@@ -128,6 +128,18 @@ def test_cpu_deform_conv_odd_sizes_taps_and_noncontiguous(ext):
         assert_close_scaled(g_ext[name], g_ref[name], 1e-10, f"grad {name}")
 
 
+def test_sampling_layout_is_what_each_backend_reads_without_a_copy(ext, monkeypatch):
+    x = torch.randn(2, 8, 5, 7).contiguous(memory_format=torch.channels_last)
+    assert ops.sampling_layout(x, backend="torch") is x  # grid_sample takes either layout
+    y = ops.sampling_layout(x, backend="ext")  # the CPU kernel reads NCHW
+    assert y.is_contiguous() and torch.equal(y, x)
+    monkeypatch.setenv("IBMVS_NHWC_KERNEL", "1")  # only CUDA has the NHWC kernel
+    assert ops.sampling_layout(x, backend="ext").is_contiguous()
+    case = make_case(N=2, C=8, Hs=5, Ws=7, dtype=torch.float32)
+    a = ext.epipolar_deform_conv(**dict(case, src_feat=case["src_feat"].contiguous(memory_format=torch.channels_last)))
+    assert torch.equal(a, ext.epipolar_deform_conv(**case))
+
+
 def test_cpu_deform_conv_gradcheck(ext):
     case = make_case(N=1, C=2, Hs=6, Ws=5, H=4, W=4, Cout=2, seed=5)
     src = case["src_feat"].clone().requires_grad_(True)

@@ -6,5 +6,6 @@ from ibmvs.model.network import IBMVS, Context, DepthOutput, Features, Iteration
 
 __all__ = [
     "IBMVS", "ModelConfig", "Features", "ViewCameras", "Context", "DepthOutput", "Iteration", "LevelOutput",
-    "estimate_depth", "pad_to_multiple", "auto_source_chunk", "use_channels_last", "save_checkpoint", "load_model", "read_checkpoint", "DEFAULT_WEIGHTS",
+    "estimate_depth", "pad_to_multiple", "auto_source_chunk", "use_channels_last", "save_checkpoint", "load_model",
+    "read_checkpoint", "DEFAULT_WEIGHTS",
 ]

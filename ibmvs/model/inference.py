@@ -34,8 +34,9 @@ def auto_source_chunk(height: int, width: int, sources: int) -> int:
 
 
 def use_channels_last(device: torch.device) -> bool:
-    """Whether inference on ``device`` runs channels-last (NHWC): on CUDA, where cuDNN and the
-    NHWC deformable-convolution kernel are faster with it; not on the CPU."""
+    """Whether inference on ``device`` runs channels-last (NHWC): on CUDA, where cuDNN's
+    convolutions were faster with it (benchmarks/README.md, H200: 553 vs 672 ms per 1984x1312
+    view); not on the CPU."""
     return torch.device(device).type == "cuda"
 
 

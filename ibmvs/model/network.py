@@ -62,7 +62,8 @@ class Context:
     B: int
     S: int
     size: tuple[int, int]  # (H, W) of the full-resolution grid
-    ref_terms: list[list[torch.Tensor]]  # per level: Conv1, Conv3, Conv6 of the references [B, ...]
+    chunk: int  # sources per D-Net/W-Net batch (S, or IBMVS.source_chunk when no gradient is needed)
+    ref_terms: list[list[torch.Tensor]]  # per level: Conv1, Conv3, Conv6 repeated per source of a chunk [B*chunk, ...]
     src_pyramids: list[list[torch.Tensor]]  # per level: source features at the 3 internal grids [B*S, ...]
     cams: list[EpipolarCameras]  # per downscale exponent e = 0..4 (grid of size / 2^e), [B*S, ...]
 
@@ -114,8 +115,9 @@ def decisiveness(level: LevelOutput, fusion: str) -> torch.Tensor:
 class IBMVS(nn.Module):
     """The IB-MVS network. See :meth:`infer` for the algorithm.
 
-    ``source_chunk`` (a run-time setting, not a weight): when no gradient is needed, the D-Nets
-    and W-Nets see at most this many sources at once (0 = all ``S``). The decisions are the same;
+    ``source_chunk`` (a run-time setting, not a weight): when no gradient is needed as
+    :meth:`prepare` runs, the D-Nets and W-Nets see at most this many sources at once (0 = all
+    ``S``). The decisions are the same;
     fewer sources per batch lower a view's peak memory (the activations scale with it) at the
     cost of more, smaller kernel launches. See :func:`ibmvs.model.inference.auto_source_chunk`.
     """
@@ -156,37 +158,39 @@ class IBMVS(nn.Module):
         K_src, R, t = (x.float().flatten(0, 1) for x in (cams.K_src, cams.R, cams.t))
         with torch.autocast(K_ref.device.type, enabled=False):  # cameras stay float32 under autocast
             grid_cams = [EpipolarCameras.at_scale(K_ref, K_src, R, t, 0.5**e) for e in range(NUM_LEVELS + 2)]
+        chunk = S if self.source_chunk <= 0 or torch.is_grad_enabled() else min(self.source_chunk, S)
         ref_terms, src_pyramids = [], []
         for l, dnet in enumerate(self.dnets):
-            ref_terms.append(dnet.reference_terms(downscale_pyramid(ref.levels[l])))
-            src_pyramids.append(downscale_pyramid(src.levels[l]))
-        return Context(B, S, (H, W), ref_terms, src_pyramids, grid_cams)
+            terms = dnet.reference_terms(downscale_pyramid(ref.levels[l]))
+            ref_terms.append([repeat_per_source(x, chunk) for x in terms])
+            src_pyramids.append([ops.sampling_layout(x) for x in downscale_pyramid(src.levels[l])])
+        return Context(B, S, (H, W), chunk, ref_terms, src_pyramids, grid_cams)
 
     # ------------------------------------------------------------------ one decision
     def decide(self, ctx: Context, inv_depth: torch.Tensor) -> list[LevelOutput]:
         """D-Net and W-Net at the three levels for hypothesis ``inv_depth [B, 1, H, W]``.
 
         Returns per level ``l`` (quarter, half, full) the masks ``B_s`` and W-Net outputs
-        ``w_s``, each ``[B, S, H / 2^(2-l), W / 2^(2-l)]``. The sources are independent here, so
-        without gradients they run in chunks of :attr:`source_chunk`.
+        ``w_s``, each ``[B, S, H / 2^(2-l), W / 2^(2-l)]``. The sources are independent here; they
+        run in batches of ``ctx.chunk`` (set by :meth:`prepare` from :attr:`source_chunk`).
         """
-        S = ctx.S
-        chunk = S if self.source_chunk <= 0 or torch.is_grad_enabled() else min(self.source_chunk, S)
-        parts = [self._decide_sources(ctx, inv_depth, s0, min(s0 + chunk, S)) for s0 in range(0, S, chunk)]
+        S, chunk = ctx.S, ctx.chunk
+        h = downscale_pyramid(inv_depth.detach().float(), NUM_LEVELS + 2)
+        parts = [self._decide_sources(ctx, h, s0, min(s0 + chunk, S)) for s0 in range(0, S, chunk)]
         if len(parts) == 1:
             return parts[0]
         return [LevelOutput(torch.cat([p[l].masks for p in parts], 1), torch.cat([p[l].weights_logit for p in parts], 1))
                 for l in range(NUM_LEVELS)]
 
-    def _decide_sources(self, ctx: Context, inv_depth: torch.Tensor, s0: int, s1: int) -> list[LevelOutput]:
-        """:meth:`decide` for the sources ``s0 <= s < s1`` only."""
+    def _decide_sources(self, ctx: Context, hyp: list[torch.Tensor], s0: int, s1: int) -> list[LevelOutput]:
+        """:meth:`decide` for the sources ``s0 <= s < s1`` only; ``hyp``: the hypothesis pyramid ``[B, 1, ...]``."""
         B, S, n = ctx.B, ctx.S, s1 - s0
-        h = downscale_pyramid(repeat_per_source(inv_depth.detach().float(), n), NUM_LEVELS + 2)
+        h = [repeat_per_source(x, n) for x in hyp]
         cams = [c.select(B, S, s0, s1) for c in ctx.cams]
         out, fo_d, fo_w = [], None, None
         for l in range(NUM_LEVELS):
             e = NUM_LEVELS - 1 - l  # downscale exponent of this level's full grid
-            ref_terms = [repeat_per_source(x, n) for x in ctx.ref_terms[l]]
+            ref_terms = [select_sources(x, B, ctx.chunk, 0, n) for x in ctx.ref_terms[l]]  # a shorter last chunk
             src = [select_sources(x, B, S, s0, s1) for x in ctx.src_pyramids[l]]
             with record_function(f"ibmvs.dnet{l}"):
                 mask, fo_d = self.dnets[l](ref_terms, src, h[e:e + 3], cams[e:e + 3], fo_d)

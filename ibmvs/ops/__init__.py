@@ -53,6 +53,12 @@ def epipolar_deform_conv(src_feat, inv_depth, K_ref_inv, K_src, R, t, weight, bi
     return _impl(backend).epipolar_deform_conv(src_feat, inv_depth, K_ref_inv, K_src, R, t, weight, bias)
 
 
+def sampling_layout(src_feat, backend=None):
+    """``src_feat [N, C, H, W]`` in the memory layout :func:`epipolar_deform_conv` reads without a
+    copy. The source features stay the same over a view's iterations: convert them once."""
+    return _impl(backend).sampling_layout(src_feat)
+
+
 def hypothesis_update(inv_depth, masks, weights_logit, step, fusion="wnet", per_source=True, backend=None):
     """See :func:`ibmvs.ops._torch_impl.hypothesis_update`."""
     return _impl(backend).hypothesis_update(inv_depth, masks, weights_logit, step, fusion, per_source)

@@ -311,6 +311,14 @@ def nhwc_kernel_enabled() -> bool:
     return _env("IBMVS_NHWC_KERNEL")
 
 
+def sampling_layout(src_feat: torch.Tensor) -> torch.Tensor:
+    """``src_feat`` in the memory layout the compiled sampling reads without copying it: channels-last
+    as it is for the NHWC kernel (CUDA, :func:`nhwc_kernel_enabled`), else contiguous (NCHW)."""
+    if src_feat.is_cuda and nhwc_kernel_enabled():
+        return src_feat
+    return src_feat.contiguous()
+
+
 def epipolar_deform_conv(
     src_feat: torch.Tensor,
     inv_depth: torch.Tensor,
@@ -337,8 +345,7 @@ def epipolar_deform_conv(
         ``[N, Cout, H, W]`` in the dtype of ``src_feat``.
     """
     _check_conv(src_feat, inv_depth, K_ref_inv, K_src, R, t, weight, bias)
-    if src_feat.is_cuda and not nhwc_kernel_enabled():
-        src_feat = src_feat.contiguous()  # channels-last features go to the NCHW kernel (see nhwc_kernel_enabled)
+    src_feat = sampling_layout(src_feat)  # a no-op when the caller prepared the features (IBMVS.prepare)
     weight = weight.to(src_feat.dtype)
     bias = None if bias is None else bias.to(src_feat.dtype)
     geo = (x.detach() for x in (inv_depth, K_ref_inv, K_src, R, t))

@@ -127,6 +127,11 @@ def hypothesis_update(
     return fused, (hs if per_source else None)
 
 
+def sampling_layout(src_feat: torch.Tensor) -> torch.Tensor:
+    """The layout :func:`epipolar_deform_conv` reads best: any (``grid_sample`` takes either)."""
+    return src_feat
+
+
 def fuse_masks(masks: torch.Tensor, weights_logit: torch.Tensor | None, fusion: str = "wnet") -> torch.Tensor:
     """Fuse per-source masks with the W-Net weights (training stage 3): ``[B, S, H, W] -> [B, 1, H, W]``."""
     if fusion == "mean":

@@ -2,13 +2,17 @@
 # One GPU lease, many jobs. Usage on the device machine (repo root):
 #   bash benchmarks/gpu_session.sh TRAIN_MINUTES [JOBS...]
 # JOBS (run in this order):
-#   train     three training stages in the foreground (S1_MIN/S2_MIN/S3_MIN minutes each;
-#             carry/init.pt, if present, initialises stage 1; carry/resume_s3.pt resumes stage 3 only)
+#   train     three training stages in the foreground (S1_MIN/S2_MIN/S3_MIN minutes each; S1_MIN=0
+#             skips stage 1; carry/init.pt, if present, initialises the first stage run;
+#             carry/resume_s3.pt resumes stage 3 only; S{1,2,3}_BATCH batch sizes (4, 4, 2);
+#             S{1,2,3}_REUSE samples per rendered scene (default REUSE, default 1))
 #   checks    in the background while training: JIT build of the CUDA ops, the GPU tests
 #             (pytest -m gpu), the one-rank NCCL torchrun check (benchmarks/nccl_check.sh; NCCL_CHECK=0 skips)
 #   accuracy  benchmarks/accuracy.py with the weights just trained
 #   opsbench  benchmarks/bench_ops.py (quiet GPU)
 #   bench     benchmarks/bench_depth.py (quiet GPU; BENCH_MIN minutes)
+#   quick     `ibmvs bench` at 1984x1312 bf16: source chunk by size / all sources x NHWC kernel off / on,
+#             then one profiled view with the 25 costliest kernels (QUICK_PROFILE_ENV: its settings)
 # Everything it produces goes under $OUT (logs.tar, weights_fp16.pt).
 set -uo pipefail
 TRAIN_MIN=${1:-6}; shift || true
@@ -44,17 +48,23 @@ if has train; then
   COMMON="--data synthetic --device cuda --size ${TRAIN_SIZE:-320x256} --steps 100000 --lr-schedule constant \
           --grad-clip 1.0 --val-scenes 0 --ckpt-every 100 --no-progress --log-every 20"
   S1=${S1_MIN:-2.5}; S2=${S2_MIN:-2.2}; S3=${S3_MIN:-1.6}
+  R1="--scene-reuse ${S1_REUSE:-${REUSE:-1}}"; R2="--scene-reuse ${S2_REUSE:-${REUSE:-1}}"; R3="--scene-reuse ${S3_REUSE:-${REUSE:-1}}"
+  B1="--batch ${S1_BATCH:-4}"; B2="--batch ${S2_BATCH:-4}"; B3="--batch ${S3_BATCH:-2}"
   INIT1=""; [ -f carry/init.pt ] && INIT1="--init carry/init.pt"
   { if [ -f carry/resume_s3.pt ]; then
       stamp "train: stage 3 from carry/resume_s3.pt"
-      python3 -m ibmvs_cli train --stage 3 --out $RUN/s3 --init carry/resume_s3.pt --max-minutes $S3 --batch 2 --lr 2e-5 $COMMON
+      python3 -m ibmvs_cli train --stage 3 --out $RUN/s3 --init carry/resume_s3.pt --max-minutes $S3 $B3 $R3 --lr 2e-5 $COMMON
     else
-      stamp "train: stage 1"
-      python3 -m ibmvs_cli train --stage 1 --out $RUN/s1 --max-minutes $S1 --batch 4 --lr 2e-4 $INIT1 $COMMON
+      INIT2=$INIT1
+      if [ "$S1" != 0 ]; then
+        stamp "train: stage 1"
+        python3 -m ibmvs_cli train --stage 1 --out $RUN/s1 --max-minutes $S1 $B1 $R1 --lr 2e-4 $INIT1 $COMMON
+        INIT2="--init $RUN/s1/last.pt"
+      fi
       stamp "train: stage 2"
-      python3 -m ibmvs_cli train --stage 2 --out $RUN/s2 --init $RUN/s1/last.pt --max-minutes $S2 --batch 4 --lr 1e-4 $COMMON
+      python3 -m ibmvs_cli train --stage 2 --out $RUN/s2 $INIT2 --max-minutes $S2 $B2 $R2 --lr 1e-4 $COMMON
       stamp "train: stage 3"
-      python3 -m ibmvs_cli train --stage 3 --out $RUN/s3 --init $RUN/s2/last.pt --max-minutes $S3 --batch 2 --lr 2e-5 $COMMON
+      python3 -m ibmvs_cli train --stage 3 --out $RUN/s3 --init $RUN/s2/last.pt --max-minutes $S3 $B3 $R3 --lr 2e-5 $COMMON
     fi; } > "$LOG/train.log" 2>&1
   stamp "train: done"
   for s in s1 s2 s3; do
@@ -96,6 +106,20 @@ if has bench; then
   timeout $(( ${BENCH_MIN:-5} * 60 + 60 )) python3 benchmarks/bench_depth.py --out "$LOG" --max-minutes ${BENCH_MIN:-5} ${BENCH_ARGS:-} \
       > "$LOG/bench.log" 2>&1
   stamp "bench: done"; pack
+fi
+if has quick; then
+  stamp "quick"
+  for run in "auto 0" "auto 1" "0 0" "0 1"; do  # source chunk (auto = by image size), NHWC kernel off/on
+    set -- $run; A=""; [ "$1" != auto ] && A="--source-chunk $1"; tag="chunk_$1_nhwc_$2"
+    IBMVS_NHWC_KERNEL=$2 timeout 60 python3 -m ibmvs_cli bench --resolution 1984x1312 --dtype bfloat16 --warmup 1 \
+        --repeats 2 --no-profile $A --json > "$LOG/bench_$tag.json" 2> "$LOG/bench_$tag.log"
+    python3 -c "import json,sys; r=json.load(open(sys.argv[1])); print(sys.argv[2], r['levers'], 'ms', round(r['time']['view_ms'],1), 'peak GB', round(r['memory']['peak_allocated_bytes']/1e9,2), '<1%', r['accuracy']['under']['1%'])" \
+        "$LOG/bench_$tag.json" $tag 2>&1 | tee -a "$LOG/quick.txt"
+    pack
+  done
+  env ${QUICK_PROFILE_ENV:-IBMVS_NHWC_KERNEL=1} timeout 90 python3 -m ibmvs_cli bench --resolution 1984x1312 --dtype bfloat16 \
+      --warmup 1 --repeats 1 --kernels 25 > "$LOG/bench_profile.txt" 2>&1
+  stamp "quick: done"; pack
 fi
 pack
 ls -la "$OUT"; cat "$LOG/timeline.txt"; tail -n 4 "$LOG"/*.log

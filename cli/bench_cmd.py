@@ -36,15 +36,17 @@ from ibmvs.bench import BenchConfig, format_report, jsonable, parse_resolution, 
 @click.option("--source-chunk", type=click.IntRange(min=0), default=None,
               help="Sources per D-Net/W-Net batch, 0 = all [default: by image size, as reconstruct].")
 @click.option("--profile/--no-profile", default=True, show_default=True, help="Per-stage breakdown (one extra view).")
+@click.option("--kernels", "top_kernels", type=click.IntRange(min=0), default=0, show_default=True,
+              help="With --profile: list this many operators with the most device time.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of the table.")
 def command(resolution, sources, iters, dtype, backend, device, warmup, repeats, views, scene_kind, seed, weights,
-            cudnn_benchmark, channels_last, source_chunk, profile, as_json):
+            cudnn_benchmark, channels_last, source_chunk, profile, top_kernels, as_json):
     """Benchmark the depth estimation on a synthetic scene."""
     cfg = BenchConfig(
         resolution=parse_resolution(resolution), sources=sources, iters=iters, dtype=dtype, backend=backend,
         device=device, warmup=warmup, repeats=repeats, views=views, seed=seed, weights=weights,
         scene_kind=scene_kind, cudnn_benchmark=cudnn_benchmark, channels_last=channels_last, source_chunk=source_chunk,
-        profile=profile,
+        profile=profile, top_kernels=top_kernels,
     ).validate()
     report = run_bench(cfg, log=lambda msg: click.echo(msg, err=True))
     if as_json:

@@ -126,6 +126,10 @@ class BenchConfig:
     profile: bool = True
     """Profile one extra view for the per-stage breakdown."""
 
+    top_kernels: int = 0
+    """With ``profile``: also list the this many operators that took the most device time (self
+    time, CUDA only; on the CPU the CPU self time), to see where a view's time goes."""
+
     fusion: bool = True
     """Time the fusion of the timed views' depth maps."""
 
@@ -152,6 +156,8 @@ class BenchConfig:
             raise InputError(f"--scene must be room or object, got {self.scene_kind!r}")
         if not 0 <= self.seed < 2**63:
             raise InputError(f"--seed must be in [0, 2^63), got {self.seed}")
+        if self.top_kernels < 0:
+            raise InputError(f"--kernels must be >= 0, got {self.top_kernels}")
         if self.source_chunk is not None and self.source_chunk < 0:
             raise InputError(f"--source-chunk must be >= 0, got {self.source_chunk}")
         return self
@@ -386,6 +392,19 @@ def stage_breakdown(events) -> dict:
     return out
 
 
+def top_operators(prof, n: int, device: bool) -> list[dict]:
+    """The ``n`` profiler entries with the most self time on the device (``device=True``; these
+    are the kernels) or on the CPU: ``{name, calls, ms, share}``, ``share`` of the summed self time."""
+    rows = []
+    for e in prof.key_averages():
+        ms = (e.self_device_time_total if device else e.self_cpu_time_total) / 1e3
+        if ms > 0:
+            rows.append({"name": e.key[:160], "calls": int(e.count), "ms": ms})
+    total = sum(r["ms"] for r in rows) or 1.0
+    rows.sort(key=lambda r: -r["ms"])
+    return [{**r, "share": r["ms"] / total} for r in rows[:n]]
+
+
 def pooled_depth_accuracy(preds: list[np.ndarray], gts: list[np.ndarray], thresholds=DEFAULT_THRESHOLDS) -> dict:
     """:func:`depth_metrics` per view and pooled over the valid pixels of all views.
 
@@ -520,8 +539,8 @@ class _ViewRunner:
         res.update(ms=tm.ms, wall_ms=tm.wall_ms, depth=out.depth[0, 0].float().cpu().numpy())
         return res
 
-    def profiled(self, r: int) -> dict:
-        """:func:`stage_breakdown` of reference ``r`` under :mod:`torch.profiler`."""
+    def profiled(self, r: int) -> tuple[dict, list[dict] | None]:
+        """:func:`stage_breakdown` and :func:`top_operators` of reference ``r`` under :mod:`torch.profiler`."""
         from torch.profiler import ProfilerActivity, profile, record_function
 
         args = self.inputs(r)
@@ -531,7 +550,8 @@ class _ViewRunner:
             with record_function(_VIEW_RANGE):
                 self.estimate(args)
             _sync(self.device)
-        return stage_breakdown(prof.events())
+        top = top_operators(prof, self.cfg.top_kernels, self.device.type == "cuda") if self.cfg.top_kernels else None
+        return stage_breakdown(prof.events()), top
 
     def fusion(self, refs: list[int], depths: list[np.ndarray]) -> dict:
         """Time :func:`fuse_point_cloud` of the depth maps of ``refs`` (on the device)."""
@@ -590,7 +610,7 @@ def run_bench_detailed(cfg: BenchConfig, scene: BenchScene | None = None, model:
             views.append(runner.timed(r))
             log(f"  view {r}: {views[-1]['ms']:.1f} ms")
         depths = [v["depth"] for v in views]
-        stages = runner.profiled(prof_ref) if cfg.profile else None
+        stages, top = runner.profiled(prof_ref) if cfg.profile else (None, None)
         fusion = None
         if cfg.fusion and len(set(timed)) == len(timed) >= 2:
             fusion = runner.fusion(timed, depths)
@@ -599,6 +619,7 @@ def run_bench_detailed(cfg: BenchConfig, scene: BenchScene | None = None, model:
     gts = [scene.depths[r].numpy() for r in timed]
     report = _report(cfg, scene, device, backend, weights_info, warnings, (warm, timed, prof_ref), views, stages,
                      fusion, pooled_depth_accuracy(depths, gts))
+    report["top_kernels"] = top
     return BenchRun(report, timed, depths, gts)
 
 
@@ -702,6 +723,10 @@ def format_report(report: dict) -> str:
             s = st[name]
             lines.append(f"{name:<10}{s['calls']:>7}{_fmt(s['device_ms']):>12}{_fmt(s['cpu_ms']):>12}")
         lines.append("(dnet ranges include sampling; 'view' is the whole profiled view)")
+    if report.get("top_kernels"):
+        lines += ["", f"{'ms':>9}{'share':>7}{'calls':>7}  operator (self time)"]
+        for k in report["top_kernels"]:
+            lines.append(f"{k['ms']:>9.1f}{100 * k['share']:>6.1f}%{k['calls']:>7}  {k['name'][:100]}")
     return "\n".join(lines)
 
 

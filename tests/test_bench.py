@@ -198,3 +198,15 @@ def test_view_floor_arithmetic():
     assert f["floor_s"] == f["memory_s"]
     assert view_floor(work, (100, 50), "float32", rates, tf32=False)["compute_s"] == pytest.approx(1e-4)
     assert view_floor(work, (100, 50), "float32", rates, tf32=True)["rate"] == "matmul_tf32_flops"
+
+
+def test_top_operators_are_the_profiled_view_s_largest_self_times():
+    res = CliRunner().invoke(cli, TINY_ARGS + ["--kernels", "5", "--json"])
+    assert res.exit_code == 0, res.output
+    top = json.loads(res.stdout)["top_kernels"]
+    assert len(top) == 5 and [k["ms"] for k in top] == sorted((k["ms"] for k in top), reverse=True)
+    assert all(k["calls"] >= 1 and 0 < k["share"] <= 1 for k in top) and sum(k["share"] for k in top) <= 1 + 1e-9
+    assert any("conv" in k["name"] or "grid_sampler" in k["name"] for k in top)  # the network's work, not bookkeeping
+    table = CliRunner().invoke(cli, TINY_ARGS + ["--kernels", "3"])
+    assert table.exit_code == 0 and "operator (self time)" in table.stdout
+    assert json.loads(CliRunner().invoke(cli, TINY_ARGS + ["--no-profile", "--json"]).stdout)["top_kernels"] is None

@@ -225,3 +225,34 @@ def test_synthetic_dataset_is_deterministic_and_disjoint_from_validation():
     seeds = [SyntheticDataset(seed=s).scene(i)[1] for s in (0, 1, 7) for i in (0, 1, 10**6)]
     assert min(seeds) >= TRAIN_SEED_BASE > max(VALIDATION_SEEDS) and len(set(seeds)) == len(seeds)
     assert not torch.equal(ds[4]["ref_image"], a["ref_image"])
+
+
+def test_synthetic_scene_reuse_serves_each_scene_reuse_times_per_block():
+    plain = SyntheticDataset(seed=3)
+    reused = SyntheticDataset(seed=3, reuse=3, pool=4)
+    assert [plain.scene_number(i) for i in range(30)] == list(range(30))  # no reuse: unchanged stream
+    for block in range(3):
+        numbers = [reused.scene_number(i) for i in range(block * 12, block * 12 + 12)]
+        assert sorted(numbers) == sorted(list(range(block * 4, block * 4 + 4)) * 3)
+    first = [reused.scene_number(i) for i in range(12)]
+    assert first != sorted(first)  # shuffled, not four runs of one scene
+    assert [reused.scene_number(i) for i in range(12)] == first  # a pure function of the index (resume)
+
+
+def test_synthetic_scene_reuse_renders_each_scene_once_and_matches_a_fresh_render(monkeypatch):
+    import ibmvs.data.datasets as datasets
+
+    calls = []
+    real = datasets.synthetic_sample
+    monkeypatch.setattr(datasets, "synthetic_sample", lambda *a, **k: calls.append(a[1]) or real(*a, **k))
+    ds = SyntheticDataset(num_src=1, width=32, height=32, seed=0, reuse=2, pool=3)
+    samples = [ds[i] for i in range(6)]
+    assert len(calls) == 3 and len(set(calls)) == 3  # three scenes, each rendered once
+    for i, s in enumerate(samples):
+        kind, seed = ds.scene(i)
+        fresh = real(kind, seed, 1, 32, 32)
+        assert all(torch.equal(s[k], fresh[k]) for k in s)
+    ds[6]  # the next block drops the cache of the previous one
+    assert set(ds._cache) == {ds.scene_number(6)}
+    with pytest.raises(InputError):
+        SyntheticDataset(reuse=0)

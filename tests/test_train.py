@@ -375,7 +375,7 @@ def test_cli_train_writes_the_run_folder(tmp_path):
 
     out = tmp_path / "run"
     args = ["train", "--stage", "1", "--out", str(out), "--steps", "2", "--size", "48x32", "--device", "cpu",
-            "--val-scenes", "1", "--log-every", "1", "--no-progress", "--features", "8,4,2"]
+            "--val-scenes", "1", "--log-every", "1", "--no-progress", "--features", "8,4,2", "--scene-reuse", "2"]
     res = CliRunner().invoke(cli, args)
     assert res.exit_code == 0, res.output
     for name in ("metrics.jsonl", "config.json", "last.pt", "final.pt"):
@@ -387,7 +387,7 @@ def test_cli_train_writes_the_run_folder(tmp_path):
     assert set(train[0]) >= {"loss", "levels", "lr", "time"} and train[0]["lr"] == 1e-4
     assert len(val) == 1 and {"object", "room"} <= set(val[0]) and 0 <= val[0]["object"]["under_1"] <= 1
     cfg = json.loads((out / "config.json").read_text())
-    assert (cfg["width"], cfg["height"], cfg["max_steps"], cfg["stage"]) == (48, 32, 2, 1)
+    assert (cfg["width"], cfg["height"], cfg["max_steps"], cfg["stage"], cfg["scene_reuse"]) == (48, 32, 2, 1, 2)
     assert isinstance(load_model(out / "final.pt"), IBMVS)
     # resume with a larger step budget continues at step 2
     res = CliRunner().invoke(cli, ["train", "--stage", "1", "--out", str(out), "--resume", "--steps", "3",

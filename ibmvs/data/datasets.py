@@ -112,12 +112,18 @@ class SyntheticDataset(Dataset):
         seed: stream seed (different seeds give disjoint scenes).
         kind_weights: relative frequencies of ``kinds`` (default: equal).
         device: where the scenes are rendered (and the samples live).
+        reuse: how many samples each rendered scene serves (1 = every sample is a new scene).
+            Rendering a scene costs far more than a training step on it (hundreds of small
+            kernels per view), so ``reuse > 1`` renders ``pool`` scenes and serves each ``reuse``
+            times, in a shuffled order, within each block of ``pool * reuse`` samples
+            (:meth:`scene_number`); the rendered scenes of the current block stay cached.
+        pool: scenes per block when ``reuse > 1`` (the cache holds at most this many samples).
     """
 
     infinite = True
 
     def __init__(self, kinds=("object", "room"), num_src: int = 1, width: int = 320, height: int = 256, seed: int = 0,
-                 kind_weights=None, device="cpu", length: int = 2**40):
+                 kind_weights=None, device="cpu", length: int = 2**40, reuse: int = 1, pool: int = 64):
         if not kinds or any(k not in ("object", "room") for k in kinds):
             raise InputError(f"synthetic kinds must be 'object' and/or 'room', got {kinds}")
         if width % STRIDE or height % STRIDE or width <= 0 or height <= 0:
@@ -129,16 +135,32 @@ class SyntheticDataset(Dataset):
         self.num_src, self.width, self.height, self.seed = int(num_src), int(width), int(height), int(seed)
         self.device = torch.device(device)
         self.length = int(length)
+        if int(reuse) < 1 or int(pool) < 1:
+            raise InputError(f"scene reuse and pool must be >= 1, got {reuse}, {pool}")
+        self.reuse, self.pool = int(reuse), int(pool)
+        self._cache: dict[int, dict] = {}  # scene number -> sample, the scenes of one block
+        self._cache_block = -1
 
     def __len__(self) -> int:
         return self.length
 
     def set_epoch(self, epoch: int) -> None:
-        """No-op (every index is a different scene already)."""
+        """No-op (the order of the samples is fixed by their indices)."""
+
+    def scene_number(self, index: int) -> int:
+        """The scene that sample ``index`` shows: ``index`` itself without reuse; else, in block
+        ``b = index // (pool * reuse)``, scene ``b * pool + j`` for a shuffled (seeded by the
+        block) sequence in which every ``j < pool`` occurs ``reuse`` times."""
+        if self.reuse == 1:
+            return index
+        n = self.pool * self.reuse
+        block, pos = divmod(index, n)
+        order = torch.randperm(n, generator=torch.Generator().manual_seed(mix_seed(self.seed, block, 11)))
+        return block * self.pool + int(order[pos]) % self.pool
 
     def scene(self, index: int) -> tuple[str, int]:
         """``(kind, scene_seed)`` of sample ``index``."""
-        scene_seed = synthetic_seed(self.seed, index)
+        scene_seed = synthetic_seed(self.seed, self.scene_number(index))
         g = torch.Generator().manual_seed(mix_seed(scene_seed, 1))
         k = int(torch.multinomial(self.kind_weights / self.kind_weights.sum(), 1, generator=g))
         return self.kinds[k], scene_seed
@@ -147,7 +169,14 @@ class SyntheticDataset(Dataset):
         if not 0 <= index < self.length:
             raise IndexError(index)
         kind, scene_seed = self.scene(index)
-        return synthetic_sample(kind, scene_seed, self.num_src, self.width, self.height, self.device)
+        if self.reuse == 1:
+            return synthetic_sample(kind, scene_seed, self.num_src, self.width, self.height, self.device)
+        number, block = self.scene_number(index), index // (self.pool * self.reuse)
+        if block != self._cache_block:
+            self._cache, self._cache_block = {}, block
+        if number not in self._cache:
+            self._cache[number] = synthetic_sample(kind, scene_seed, self.num_src, self.width, self.height, self.device)
+        return self._cache[number]
 
 
 # ------------------------------------------------------------------------------------ real data

@@ -28,7 +28,7 @@ SYNTHETIC_KINDS = ("object", "room")
 STREAM_FIELDS = (
     "stage", "data", "kinds", "kind_weights", "width", "height", "batch_size", "num_sources", "src_pool",
     "iterations", "level_weights", "stage1_hypothesis", "fusion", "prob_eps", "lr", "lr_schedule",
-    "adam_betas", "grad_clip", "seed",
+    "adam_betas", "grad_clip", "seed", "scene_reuse", "scene_pool",
 )
 
 
@@ -141,6 +141,13 @@ class TrainConfig:
     num_workers: int = 0
     """Data-loading worker processes for real datasets (synthetic data is rendered in-process)."""
 
+    scene_reuse: int = 1
+    """Synthetic data: training samples served by each rendered scene (1 = a new scene every
+    sample). Rendering costs more than a step at small sizes; see :class:`ibmvs.data.datasets.SyntheticDataset`."""
+
+    scene_pool: int = 64
+    """Synthetic data with ``scene_reuse > 1``: scenes rendered (and cached) per block."""
+
     # ------------------------------------------------------------------------------------
     @classmethod
     def for_stage(cls, stage: int, **overrides) -> "TrainConfig":
@@ -181,7 +188,8 @@ class TrainConfig:
             v = getattr(self, name)
             if v is not None and (v < 16 or v % 16):
                 bad(name, f"must be a positive multiple of 16, got {v}")
-        for name in ("batch_size", "num_sources", "src_pool", "iterations", "max_steps", "checkpoint_every", "log_every"):
+        for name in ("batch_size", "num_sources", "src_pool", "iterations", "max_steps", "checkpoint_every", "log_every",
+                     "scene_reuse", "scene_pool"):
             if int(getattr(self, name)) < 1:
                 bad(name, f"must be >= 1, got {getattr(self, name)}")
         if self.src_pool < self.num_sources:

@@ -91,7 +91,8 @@ def learning_rate(cfg: TrainConfig, step: int) -> float:
 def build_dataset(cfg: TrainConfig, device: torch.device):
     """The training dataset of ``cfg.data`` (synthetic: rendered on ``device``)."""
     if cfg.data == "synthetic":
-        return SyntheticDataset(cfg.kinds, cfg.num_sources, cfg.width, cfg.height, cfg.seed, cfg.kind_weights, device)
+        return SyntheticDataset(cfg.kinds, cfg.num_sources, cfg.width, cfg.height, cfg.seed, cfg.kind_weights, device,
+                                reuse=cfg.scene_reuse, pool=cfg.scene_pool)
     return open_dataset(cfg.data, num_src=cfg.num_sources, src_pool=cfg.src_pool, width=cfg.width,
                         height=cfg.height, seed=cfg.seed)
 

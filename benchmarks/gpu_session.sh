@@ -12,7 +12,8 @@
 #   opsbench  benchmarks/bench_ops.py (quiet GPU)
 #   bench     benchmarks/bench_depth.py (quiet GPU; BENCH_MIN minutes)
 #   quick     `ibmvs bench` at 1984x1312 bf16: source chunk by size / all sources x NHWC kernel off / on,
-#             then one profiled view with the 25 costliest kernels (QUICK_PROFILE_ENV: its settings)
+#             then one profiled view with the 25 costliest kernels (QUICK_PROFILE_ENV: its settings;
+#             QUICK_PROFILE=0 skips it; QUICK_RUNS="auto 1,0 0" picks the runs "CHUNK NHWC")
 # Everything it produces goes under $OUT (logs.tar, weights_fp16.pt).
 set -uo pipefail
 TRAIN_MIN=${1:-6}; shift || true
@@ -109,7 +110,8 @@ if has bench; then
 fi
 if has quick; then
   stamp "quick"
-  for run in "auto 0" "auto 1" "0 0" "0 1"; do  # source chunk (auto = by image size), NHWC kernel off/on
+  IFS=, read -ra RUNS <<< "${QUICK_RUNS:-auto 0,auto 1,0 0,0 1}"
+  for run in "${RUNS[@]}"; do  # source chunk (auto = by image size), NHWC kernel off/on
     set -- $run; A=""; [ "$1" != auto ] && A="--source-chunk $1"; tag="chunk_$1_nhwc_$2"
     IBMVS_NHWC_KERNEL=$2 timeout 60 python3 -m ibmvs_cli bench --resolution 1984x1312 --dtype bfloat16 --warmup 1 \
         --repeats 2 --no-profile $A --json > "$LOG/bench_$tag.json" 2> "$LOG/bench_$tag.log"
@@ -117,7 +119,7 @@ if has quick; then
         "$LOG/bench_$tag.json" $tag 2>&1 | tee -a "$LOG/quick.txt"
     pack
   done
-  env ${QUICK_PROFILE_ENV:-IBMVS_NHWC_KERNEL=1} timeout 90 python3 -m ibmvs_cli bench --resolution 1984x1312 --dtype bfloat16 \
+  [ "${QUICK_PROFILE:-1}" = 1 ] && env ${QUICK_PROFILE_ENV:-IBMVS_NHWC_KERNEL=1} timeout 90 python3 -m ibmvs_cli bench --resolution 1984x1312 --dtype bfloat16 \
       --warmup 1 --repeats 1 --kernels 25 > "$LOG/bench_profile.txt" 2>&1
   stamp "quick: done"; pack
 fi

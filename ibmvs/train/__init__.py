@@ -5,7 +5,7 @@
 * :mod:`ibmvs.train.stages` — one loss function per stage, and :class:`TrainingStep`.
 * :mod:`ibmvs.train.loop` — :class:`Trainer`: checkpoints, resume, metrics, validation.
 * :mod:`ibmvs.train.validation` — held-out synthetic validation with depth accuracy.
-* :mod:`ibmvs.train.recipe` — the recipe of the shipped weights (``python -m ibmvs.train.recipe``).
+* :mod:`ibmvs.train.recipe` — a resumable three-stage recipe from scratch (``python -m ibmvs.train.recipe``).
 """
 from ibmvs.train.config import STAGE_DEFAULTS, TrainConfig
 from ibmvs.train.loop import Trainer

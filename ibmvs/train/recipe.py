@@ -1,4 +1,7 @@
-"""The default training recipe of the shipped weights: stages 1, 2, 3 on synthetic scenes, one GPU.
+"""A resumable training recipe from scratch: stages 1, 2, 3 on synthetic scenes, one GPU.
+
+(The shipped weights were not trained with it: they come from ``benchmarks/gpu_session.sh``'s
+``train`` job, continuing earlier weights; ``ibmvs/weights/ibmvs_default.json`` records how.)
 
 ``python -m ibmvs.train.recipe --out DIR --minutes M`` trains for at most ``M`` minutes and can be
 called again and again (e.g. in separate 10-minute commands): each call continues the first
@@ -42,7 +45,7 @@ class RecipeStage:
         return TrainConfig.for_stage(self.stage, **{**self.settings, **extra})
 
 
-#: The recipe of the shipped weights, aimed at about 15 minutes on one H100: stage 1 about 6,
+#: The default recipe, aimed at about 15 minutes on one H100: stage 1 about 6,
 #: stage 2 about 5, stage 3 about 3 minutes, plus validation. The step counts are estimates (no
 #: GPU timing was available when they were set): the progress bar's ETA of a first call shows the
 #: real rate; adjust ``max_steps`` before a stage starts (with the cosine schedule a started

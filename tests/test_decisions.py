@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from ibmvs.eval.decisions import decision_trace, fused_mask, pool_traces
+from ibmvs.eval.decisions import decision_trace, pool_traces
 from ibmvs.geometry import inverse_depth_range
 from ibmvs.model.network import Iteration, LevelOutput
 
@@ -62,10 +62,3 @@ def test_invalid_gt_is_ignored_and_traces_pool_by_pixel_count():
     assert pooled[0]["valid"] == 72 and pooled[0]["fused_correct"] == pytest.approx(48 / 72)
     empty = decision_trace(_history(gt, 1.0, 4.0, 1), torch.zeros(6, 8), 1.0, 4.0, "wnet")
     assert math.isnan(empty[0]["fused_correct"]) and empty[0]["valid"] == 0
-
-
-def test_fused_mask_weights_sources_by_exp_minus_w():
-    masks = torch.tensor([1.0, 0.0]).view(1, 2, 1, 1)
-    w = torch.tensor([0.0, math.log(3.0)]).view(1, 2, 1, 1)  # W = 1 and 1/3
-    assert float(fused_mask(masks, w, "wnet")) == pytest.approx(0.75)
-    assert float(fused_mask(masks, w, "mean")) == pytest.approx(0.5)

@@ -160,7 +160,10 @@ class SyntheticDataset(Dataset):
 
     def scene(self, index: int) -> tuple[str, int]:
         """``(kind, scene_seed)`` of sample ``index``."""
-        scene_seed = synthetic_seed(self.seed, self.scene_number(index))
+        return self._scene(self.scene_number(index))
+
+    def _scene(self, number: int) -> tuple[str, int]:
+        scene_seed = synthetic_seed(self.seed, number)
         g = torch.Generator().manual_seed(mix_seed(scene_seed, 1))
         k = int(torch.multinomial(self.kind_weights / self.kind_weights.sum(), 1, generator=g))
         return self.kinds[k], scene_seed
@@ -168,10 +171,11 @@ class SyntheticDataset(Dataset):
     def __getitem__(self, index: int) -> dict:
         if not 0 <= index < self.length:
             raise IndexError(index)
-        kind, scene_seed = self.scene(index)
+        number = self.scene_number(index)
+        kind, scene_seed = self._scene(number)
         if self.reuse == 1:
             return synthetic_sample(kind, scene_seed, self.num_src, self.width, self.height, self.device)
-        number, block = self.scene_number(index), index // (self.pool * self.reuse)
+        block = index // (self.pool * self.reuse)
         if block != self._cache_block:
             self._cache, self._cache_block = {}, block
         if number not in self._cache:

@@ -12,17 +12,9 @@ from __future__ import annotations
 
 import torch
 
+from ibmvs import ops
 from ibmvs.geometry import inverse_depth_range
 from ibmvs.model.network import Iteration
-
-
-def fused_mask(masks: torch.Tensor, weights_logit: torch.Tensor, fusion: str) -> torch.Tensor:
-    """``B^t = sum_s W_s B_s / sum_s W_s`` with ``W_s = exp(-w_s)`` (``"wnet"``) or the mean over
-    the sources (``"mean"``): ``[B, S, H, W] -> [B, 1, H, W]``."""
-    masks = masks.float()
-    if fusion == "mean":
-        return masks.mean(1, keepdim=True)
-    return (torch.softmax(-weights_logit.float(), 1) * masks).sum(1, keepdim=True)
 
 
 def decision_trace(history: list[Iteration], gt_depth: torch.Tensor, depth_min: float, depth_max: float,
@@ -54,7 +46,7 @@ def decision_trace(history: list[Iteration], gt_depth: torch.Tensor, depth_min: 
         h = it.inv_depth[0, 0, :H, :W].float()[valid]
         full = it.levels[-1]
         towards_nearer = inv_gt > h  # the GT is nearer: the update should raise H (B = 1)
-        fused = fused_mask(full.masks, full.weights_logit, fusion)[0, 0, :H, :W][valid] > 0.5
+        fused = ops.fuse_masks(full.masks.float(), full.weights_logit, fusion)[0, 0, :H, :W][valid] > 0.5
         per_src = full.masks[0, :, :H, :W].float()[:, valid] > 0.5  # [S, n]
         rows.append({
             "t": it.t,

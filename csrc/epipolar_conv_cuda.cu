@@ -63,14 +63,31 @@ __device__ __forceinline__ acc_t bilinear_read(const scalar_t* __restrict__ f, c
          s.w[2] * static_cast<acc_t>(f[s.off[2]]) + s.w[3] * static_cast<acc_t>(f[s.off[3]]);
 }
 
-template <typename scalar_t, typename acc_t, int TILE>
+//! Loads V consecutive elements: one 16-byte vector when V > 1 (the caller guarantees alignment).
+template <typename scalar_t, int V>
+__device__ __forceinline__ void load_vec(const scalar_t* __restrict__ p, scalar_t (&v)[V]) {
+  if constexpr (V == 1) {
+    v[0] = p[0];
+  } else {
+    static_assert(sizeof(scalar_t) * V == 16, "V elements must make one 16-byte vector");
+    const uint4 u = __ldg(reinterpret_cast<const uint4*>(p));
+    memcpy(v, &u, 16);
+  }
+}
+
+//! Forward pass, one thread per output pixel and channel tile. V selects the memory layout of
+//! src and out: V == 0 NCHW (src [N, C, Hs, Ws], out [N, Cout, H, W]: one read per corner and
+//! channel); V >= 1 NHWC (src [N, Hs, Ws, C], out [N, H, W, Cout]: a corner's channels are
+//! contiguous and read V at a time, 16-byte vectors for V > 1 with C % V == 0, so 4 * K * C / V
+//! loads per pixel instead of 4 * K * C).
+template <typename scalar_t, typename acc_t, int TILE, int V>
 __global__ void __launch_bounds__(kThreads)
-    forward_kernel(const scalar_t* __restrict__ src,    // [N, C, Hs, Ws]
+    forward_kernel(const scalar_t* __restrict__ src,    // [N, C, Hs, Ws] or [N, Hs, Ws, C]
                    const acc_t* __restrict__ hyp,       // [N, H * W]
                    const acc_t* __restrict__ cams,      // [N, 12]
                    const acc_t* __restrict__ wpack,     // [tiles, K, C, TILE]
                    const scalar_t* __restrict__ bias,   // [Cout] or nullptr
-                   scalar_t* __restrict__ out,          // [N, Cout, H, W]
+                   scalar_t* __restrict__ out,          // [N, Cout, H, W] or [N, H, W, Cout]
                    int C, int Hs, int Ws, int H, int W, int Cout, int K) {  // grid (pixel blocks, tiles, N)
   extern __shared__ __align__(16) unsigned char smem_raw[];
   acc_t* wsh = reinterpret_cast<acc_t*>(smem_raw);
@@ -101,109 +118,47 @@ __global__ void __launch_bounds__(kThreads)
       Bilinear<acc_t> s;
       if (!bilinear_corners<acc_t>(g.px + off * g.ux, g.py + off * g.uy, Hs, Ws, s)) continue;
       const acc_t* wk = wsh + k * C * TILE;
-      const scalar_t* f = base;
-      for (int c = 0; c < C; ++c, f += plane) {
-        const acc_t v = bilinear_read<acc_t>(f, s);
-        const acc_t* wkc = wk + c * TILE;
-#pragma unroll
-        for (int o = 0; o < TILE; ++o) acc[o] += wkc[o] * v;
-      }
-    }
-  }
-  const int o0 = tile * TILE;
-  scalar_t* dst = out + (int64_t(n) * Cout + o0) * HW + pix;
-#pragma unroll
-  for (int o = 0; o < TILE; ++o) {
-    if (o0 + o < Cout) {
-      acc_t r = acc[o];
-      if (bias != nullptr) r += static_cast<acc_t>(bias[o0 + o]);
-      dst[int64_t(o) * HW] = static_cast<scalar_t>(r);
-    }
-  }
-}
-
-//! Loads V consecutive elements: one 16-byte vector when V > 1 (the caller guarantees alignment).
-template <typename scalar_t, int V>
-__device__ __forceinline__ void load_vec(const scalar_t* __restrict__ p, scalar_t (&v)[V]) {
-  if constexpr (V == 1) {
-    v[0] = p[0];
-  } else {
-    static_assert(sizeof(scalar_t) * V == 16, "V elements must make one 16-byte vector");
-    const uint4 u = __ldg(reinterpret_cast<const uint4*>(p));
-    memcpy(v, &u, 16);
-  }
-}
-
-//! Channels-last forward: src [N, Hs, Ws, C] and out [N, H, W, Cout] in memory (NHWC). A corner's
-//! C channels are contiguous, so a thread reads them V at a time (16-byte vectors for V > 1,
-//! C % V == 0) instead of one plane per channel: 4 * K * C / V loads per pixel instead of
-//! 4 * K * C. Otherwise the same work as forward_kernel.
-template <typename scalar_t, typename acc_t, int TILE, int V>
-__global__ void __launch_bounds__(kThreads)
-    forward_nhwc_kernel(const scalar_t* __restrict__ src,    // [N, Hs, Ws, C]
-                        const acc_t* __restrict__ hyp,       // [N, H * W]
-                        const acc_t* __restrict__ cams,      // [N, 12]
-                        const acc_t* __restrict__ wpack,     // [tiles, K, C, TILE]
-                        const scalar_t* __restrict__ bias,   // [Cout] or nullptr
-                        scalar_t* __restrict__ out,          // [N, H, W, Cout]
-                        int C, int Hs, int Ws, int H, int W, int Cout, int K) {  // grid (pixel blocks, tiles, N)
-  extern __shared__ __align__(16) unsigned char smem_raw[];
-  acc_t* wsh = reinterpret_cast<acc_t*>(smem_raw);
-  __shared__ acc_t cam[kCamStride];
-  const int tile = blockIdx.y;
-  const int n = blockIdx.z;
-  const int wcount = K * C * TILE;
-  const acc_t* wsrc = wpack + int64_t(tile) * wcount;
-  for (int q = threadIdx.x; q < wcount; q += blockDim.x) wsh[q] = wsrc[q];
-  if (threadIdx.x < kCamStride) cam[threadIdx.x] = cams[n * kCamStride + threadIdx.x];
-  __syncthreads();
-
-  const int HW = H * W;
-  const int pix = blockIdx.x * blockDim.x + threadIdx.x;
-  if (pix >= HW) return;
-  const int i = pix / W;
-  const int j = pix - i * W;
-  acc_t acc[TILE];
-#pragma unroll
-  for (int o = 0; o < TILE; ++o) acc[o] = acc_t(0);
-  const EpipolarPoint<acc_t> g =
-      epipolar_point<acc_t>(cam, acc_t(j) + acc_t(0.5), acc_t(i) + acc_t(0.5), hyp[int64_t(n) * HW + pix]);
-  if (g.in_front) {
-    const scalar_t* base = src + int64_t(n) * Hs * Ws * C;
-    for (int k = 0; k < K; ++k) {
-      const acc_t off = acc_t(k - kTapCenter);
-      Bilinear<acc_t> s;
-      if (!bilinear_corners<acc_t>(g.px + off * g.ux, g.py + off * g.uy, Hs, Ws, s)) continue;
-      const acc_t* wk = wsh + k * C * TILE;
-      const scalar_t* p0 = base + int64_t(s.off[0]) * C;
-      const scalar_t* p1 = base + int64_t(s.off[1]) * C;
-      const scalar_t* p2 = base + int64_t(s.off[2]) * C;
-      const scalar_t* p3 = base + int64_t(s.off[3]) * C;
-      for (int c0 = 0; c0 < C; c0 += V) {
-        scalar_t x0[V], x1[V], x2[V], x3[V];
-        load_vec<scalar_t, V>(p0 + c0, x0);
-        load_vec<scalar_t, V>(p1 + c0, x1);
-        load_vec<scalar_t, V>(p2 + c0, x2);
-        load_vec<scalar_t, V>(p3 + c0, x3);
-#pragma unroll
-        for (int q = 0; q < V; ++q) {
-          const acc_t v = s.w[0] * static_cast<acc_t>(x0[q]) + s.w[1] * static_cast<acc_t>(x1[q]) +
-                          s.w[2] * static_cast<acc_t>(x2[q]) + s.w[3] * static_cast<acc_t>(x3[q]);
-          const acc_t* wkc = wk + (c0 + q) * TILE;
+      if constexpr (V == 0) {
+        const scalar_t* f = base;
+        for (int c = 0; c < C; ++c, f += plane) {
+          const acc_t v = bilinear_read<acc_t>(f, s);
+          const acc_t* wkc = wk + c * TILE;
 #pragma unroll
           for (int o = 0; o < TILE; ++o) acc[o] += wkc[o] * v;
+        }
+      } else {
+        const scalar_t* p0 = base + int64_t(s.off[0]) * C;
+        const scalar_t* p1 = base + int64_t(s.off[1]) * C;
+        const scalar_t* p2 = base + int64_t(s.off[2]) * C;
+        const scalar_t* p3 = base + int64_t(s.off[3]) * C;
+        for (int c0 = 0; c0 < C; c0 += V) {
+          scalar_t x0[V], x1[V], x2[V], x3[V];
+          load_vec<scalar_t, V>(p0 + c0, x0);
+          load_vec<scalar_t, V>(p1 + c0, x1);
+          load_vec<scalar_t, V>(p2 + c0, x2);
+          load_vec<scalar_t, V>(p3 + c0, x3);
+#pragma unroll
+          for (int q = 0; q < V; ++q) {
+            const acc_t v = s.w[0] * static_cast<acc_t>(x0[q]) + s.w[1] * static_cast<acc_t>(x1[q]) +
+                            s.w[2] * static_cast<acc_t>(x2[q]) + s.w[3] * static_cast<acc_t>(x3[q]);
+            const acc_t* wkc = wk + (c0 + q) * TILE;
+#pragma unroll
+            for (int o = 0; o < TILE; ++o) acc[o] += wkc[o] * v;
+          }
         }
       }
     }
   }
   const int o0 = tile * TILE;
-  scalar_t* dst = out + (int64_t(n) * HW + pix) * Cout + o0;
+  // NCHW: channel o of this pixel lies HW elements after channel o - 1; NHWC: right after it
+  const int64_t ostride = V == 0 ? int64_t(HW) : 1;
+  scalar_t* dst = V == 0 ? out + (int64_t(n) * Cout + o0) * HW + pix : out + (int64_t(n) * HW + pix) * Cout + o0;
 #pragma unroll
   for (int o = 0; o < TILE; ++o) {
     if (o0 + o < Cout) {
       acc_t r = acc[o];
       if (bias != nullptr) r += static_cast<acc_t>(bias[o0 + o]);
-      dst[o] = static_cast<scalar_t>(r);
+      dst[int64_t(o) * ostride] = static_cast<scalar_t>(r);
     }
   }
 }
@@ -419,9 +374,9 @@ void epipolar_conv_forward_cuda(const at::Tensor& src, const at::Tensor& hyp, co
                                                  out.data_ptr<scalar_t>(), int(C), Hs, Ws, H, W, int(Cout), int(K));
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       };
-      if (!nhwc) launch(forward_kernel<scalar_t, acc_t, TILE>);
-      else if (vec) launch(forward_nhwc_kernel<scalar_t, acc_t, TILE, kVec>);
-      else launch(forward_nhwc_kernel<scalar_t, acc_t, TILE, 1>);
+      if (!nhwc) launch(forward_kernel<scalar_t, acc_t, TILE, 0>);
+      else if (vec) launch(forward_kernel<scalar_t, acc_t, TILE, kVec>);
+      else launch(forward_kernel<scalar_t, acc_t, TILE, 1>);
     });
   });
 }

@@ -522,7 +522,7 @@ def _look_at(center, target):
     pytest.param("cuda", True, True, marks=[cuda, pytest.mark.gpu])])
 def test_model_backend_ext_matches_torch(ext, device, fast, nhwc, monkeypatch):
     """ext vs torch on a full forward pass; ``fast``: the ext run as reconstruct runs it on a GPU
-    (channels-last network and features, so the NHWC kernel, and one source per batch)."""
+    (channels-last network and features, one source per batch); ``nhwc``: with the NHWC kernel on."""
     if device == "cuda" and not _cuda_ok():
         pytest.skip("the extension has no CUDA kernels")
     if nhwc:

@@ -117,9 +117,8 @@ class IBMVS(nn.Module):
 
     ``source_chunk`` (a run-time setting, not a weight): when no gradient is needed as
     :meth:`prepare` runs, the D-Nets and W-Nets see at most this many sources at once (0 = all
-    ``S``). The decisions are the same;
-    fewer sources per batch lower a view's peak memory (the activations scale with it) at the
-    cost of more, smaller kernel launches. See :func:`ibmvs.model.inference.auto_source_chunk`.
+    ``S``). The decisions are the same; fewer sources per batch lower a view's peak memory (the
+    activations scale with it) at the cost of more, smaller kernel launches. See :func:`ibmvs.model.inference.auto_source_chunk`.
     """
 
     def __init__(self, cfg: ModelConfig | None = None):

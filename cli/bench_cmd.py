@@ -37,7 +37,7 @@ from ibmvs.bench import BenchConfig, format_report, jsonable, parse_resolution, 
               help="Sources per D-Net/W-Net batch, 0 = all [default: by image size, as reconstruct].")
 @click.option("--profile/--no-profile", default=True, show_default=True, help="Per-stage breakdown (one extra view).")
 @click.option("--kernels", "top_kernels", type=click.IntRange(min=0), default=0, show_default=True,
-              help="With --profile: list this many operators with the most device time.")
+              help="With --profile: list this many kernels with the most device time (CPU: operators by CPU time).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of the table.")
 def command(resolution, sources, iters, dtype, backend, device, warmup, repeats, views, scene_kind, seed, weights,
             cudnn_benchmark, channels_last, source_chunk, profile, top_kernels, as_json):

@@ -127,8 +127,8 @@ class BenchConfig:
     """Profile one extra view for the per-stage breakdown."""
 
     top_kernels: int = 0
-    """With ``profile``: also list the this many operators that took the most device time (self
-    time, CUDA only; on the CPU the CPU self time), to see where a view's time goes."""
+    """With ``profile``: also list this many kernels that took the most device time (on the CPU:
+    the operators with the most CPU self time), to see where a view's time goes."""
 
     fusion: bool = True
     """Time the fusion of the timed views' depth maps."""
@@ -393,10 +393,18 @@ def stage_breakdown(events) -> dict:
 
 
 def top_operators(prof, n: int, device: bool) -> list[dict]:
-    """The ``n`` profiler entries with the most self time on the device (``device=True``; these
-    are the kernels) or on the CPU: ``{name, calls, ms, share}``, ``share`` of the summed self time."""
+    """The ``n`` costliest entries of a profile: ``{name, calls, ms, share}`` (``share`` of the total).
+
+    ``device=True``: the device's own entries (kernels, copies) by their time; the CPU-side
+    operators that launched them are left out, or every kernel would count twice.
+    ``device=False``: the CPU operators by their self time.
+    """
+    from torch.autograd import DeviceType
+
     rows = []
     for e in prof.key_averages():
+        if device and e.device_type == DeviceType.CPU:
+            continue
         ms = (e.self_device_time_total if device else e.self_cpu_time_total) / 1e3
         if ms > 0:
             rows.append({"name": e.key[:160], "calls": int(e.count), "ms": ms})
@@ -618,12 +626,12 @@ def run_bench_detailed(cfg: BenchConfig, scene: BenchScene | None = None, model:
             warnings.append("fusion not timed: it needs at least 2 distinct timed views")
     gts = [scene.depths[r].numpy() for r in timed]
     report = _report(cfg, scene, device, backend, weights_info, warnings, (warm, timed, prof_ref), views, stages,
-                     fusion, pooled_depth_accuracy(depths, gts))
-    report["top_kernels"] = top
+                     top, fusion, pooled_depth_accuracy(depths, gts))
     return BenchRun(report, timed, depths, gts)
 
 
-def _report(cfg, scene, device, backend, weights_info, warnings, schedule, views, stages, fusion, accuracy) -> dict:
+def _report(cfg, scene, device, backend, weights_info, warnings, schedule, views, stages, top, fusion,
+            accuracy) -> dict:
     """The JSON-ready report of :func:`run_bench_detailed`."""
     warm, timed, prof_ref = schedule
     cuda = device.type == "cuda"
@@ -661,6 +669,7 @@ def _report(cfg, scene, device, backend, weights_info, warnings, schedule, views
         },
         "stages": stages,
         "stages_note": "dnet{l} includes sampling; device_ms sums the kernels launched inside the range",
+        "top_kernels": top,
         "fusion": fusion,
         "accuracy": accuracy,
         "levers": resolve_levers(cfg, device),

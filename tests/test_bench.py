@@ -210,3 +210,25 @@ def test_top_operators_are_the_profiled_view_s_largest_self_times():
     table = CliRunner().invoke(cli, TINY_ARGS + ["--kernels", "3"])
     assert table.exit_code == 0 and "operator (self time)" in table.stdout
     assert json.loads(CliRunner().invoke(cli, TINY_ARGS + ["--no-profile", "--json"]).stdout)["top_kernels"] is None
+
+
+def test_top_operators_on_a_device_count_each_kernel_once():
+    """The CPU operator that launches a kernel carries the kernel's device time too: only the device entries count."""
+    from types import SimpleNamespace
+
+    from torch.autograd import DeviceType
+
+    from ibmvs.bench import top_operators
+
+    def entry(key, dev, device_us, cpu_us, count=1):
+        return SimpleNamespace(key=key, device_type=dev, self_device_time_total=device_us, self_cpu_time_total=cpu_us,
+                               count=count)
+
+    prof = SimpleNamespace(key_averages=lambda: [
+        entry("aten::cudnn_convolution", DeviceType.CPU, 3000.0, 50.0), entry("sm90_conv_kernel", DeviceType.CUDA, 3000.0, 0.0, 9),
+        entry("aten::add", DeviceType.CPU, 1000.0, 20.0), entry("add_kernel", DeviceType.CUDA, 1000.0, 0.0, 9)])
+    top = top_operators(prof, 5, device=True)
+    assert [k["name"] for k in top] == ["sm90_conv_kernel", "add_kernel"]
+    assert [k["ms"] for k in top] == [3.0, 1.0] and [k["share"] for k in top] == [0.75, 0.25] and top[0]["calls"] == 9
+    cpu = top_operators(prof, 1, device=False)
+    assert [(k["name"], k["ms"]) for k in cpu] == [("aten::cudnn_convolution", 0.05)]

@@ -160,6 +160,14 @@ def _read_lines(path: Path) -> list[str]:
     return [line.rstrip("\r") for line in lines]
 
 
+def _records(path: Path):
+    """(`"line N"`, the stripped line) for each non-empty, non-comment line of a COLMAP text file."""
+    for lineno, raw in enumerate(_read_lines(path), 1):
+        line = raw.strip()
+        if line and not line.startswith("#"):
+            yield f"line {lineno}", line
+
+
 class _Cursor:
     """Bounds-checked reading of a little-endian binary file held in memory."""
 
@@ -366,11 +374,7 @@ def read_cameras_txt(path: str | os.PathLike) -> dict[int, Camera]:
     """
     path = Path(path)
     cameras: dict[int, Camera] = {}
-    for lineno, raw in enumerate(_read_lines(path), 1):
-        line = raw.strip()
-        if not line or line.startswith("#"):
-            continue
-        where = f"line {lineno}"
+    for where, line in _records(path):
         parts = line.split()
         if len(parts) < 4:
             raise FormatError(path, f"{where}: expected 'CAMERA_ID MODEL WIDTH HEIGHT PARAMS...', got {line[:60]!r}")
@@ -599,11 +603,7 @@ def read_points3D_txt(path: str | os.PathLike) -> dict[int, Point3D]:
     """
     path = Path(path)
     points: dict[int, Point3D] = {}
-    for lineno, raw in enumerate(_read_lines(path), 1):
-        line = raw.strip()
-        if not line or line.startswith("#"):
-            continue
-        where = f"line {lineno}"
+    for where, line in _records(path):
         parts = line.split()
         if len(parts) < 8 or (len(parts) - 8) % 2:
             raise FormatError(

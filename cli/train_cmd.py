@@ -16,7 +16,7 @@ from click.core import ParameterSource
 
 from ibmvs import distributed
 from ibmvs.errors import InputError
-from ibmvs.train.config import TrainConfig
+from ibmvs.train.config import STAGE1_HYPOTHESES, TrainConfig
 from ibmvs.train.loop import CONFIG, Trainer
 from ibmvs.train.validation import format_validation
 
@@ -35,7 +35,7 @@ _FIELDS = {
     "device": "device", "val_every": "validate_every", "ckpt_every": "checkpoint_every", "val_scenes": "val_scenes",
     "lr": "lr", "sources": "num_sources", "iterations": "iterations", "seed": "seed", "grad_clip": "grad_clip",
     "amp": "amp", "log_every": "log_every", "workers": "num_workers", "lr_schedule": "lr_schedule",
-    "scene_reuse": "scene_reuse",
+    "scene_reuse": "scene_reuse", "hypotheses": "stage1_hypothesis",
 }
 
 
@@ -102,6 +102,8 @@ def resolve_config(ctx: click.Context, params: dict) -> TrainConfig:
 @click.option("--workers", type=click.IntRange(min=0), default=None, help="Loader processes for real datasets.")
 @click.option("--scene-reuse", type=click.IntRange(min=1), default=None,
               help="Synthetic data: samples per rendered scene (default 1: a new scene every sample).")
+@click.option("--hypotheses", type=click.Choice(STAGE1_HYPOTHESES), default=None,
+              help="Stage 1 hypotheses (default constant, the paper's; near_gt/mixed: ours, see TrainConfig).")
 @click.option("--features", default=None, help="FPN feature channels F0,F1,F2 of a fresh network (default 32,16,8).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.pass_context

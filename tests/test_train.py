@@ -17,7 +17,8 @@ from ibmvs.model import IBMVS, LevelOutput, ModelConfig, load_model
 from ibmvs.train.config import TrainConfig
 from ibmvs.train.losses import ground_truth_pyramid, gt_mask, multilevel_loss
 from ibmvs.train.loop import BatchStream, Trainer
-from ibmvs.train.stages import STAGE_LOSSES, pick_sources, trainable_parameters
+from ibmvs.geometry import inverse_depth_range
+from ibmvs.train.stages import STAGE_LOSSES, pick_sources, stage1_hypotheses, trainable_parameters
 from tests.test_model import rig_cameras, small_rig
 
 H, W = 32, 32
@@ -172,6 +173,47 @@ def test_stage1_hypothesis_is_constant_and_uniform_in_inverse_depth(tiny_batches
     assert all((h == h.flatten()[0]).all() for h in seen)  # constant over the image
     assert vals.min() >= 1 / 4.0 and vals.max() <= 1 / 1.0  # within [D_max, D_min]
     assert vals.max() - vals.min() > 0.3  # spread over the range
+
+
+def test_stage1_near_gt_hypotheses_lie_within_a_late_search_interval(tiny_batches):
+    batch = tiny_batches[1]
+    gt = ground_truth_pyramid(batch["ref_depth"])
+    valid, h_gt = gt.valid[-1], gt.inv_depth[-1]
+    D_min, D_max, R = inverse_depth_range(batch["depth_min"].float(), batch["depth_max"].float())
+    lo, hi = D_max.view(-1, 1, 1, 1), D_min.view(-1, 1, 1, 1)
+    cfg = TrainConfig.for_stage(1, stage1_hypothesis="near_gt", iterations=8)
+    worst, above, below = 0.0, 0, 0
+    for k in range(20):
+        hyp = stage1_hypotheses(batch, gt, cfg, torch.Generator().manual_seed(k))
+        assert hyp.shape == h_gt.shape and (hyp >= lo - 1e-6).all() and (hyp <= hi + 1e-6).all()
+        off = (hyp - h_gt)[valid] / R.abs().view(-1, 1, 1, 1).expand_as(h_gt)[valid]
+        worst = max(worst, off.abs().max().item())
+        above, below = above + int((off > 0).sum()), below + int((off < 0).sum())
+        # a smooth offset: between neighbours it changes by at most its range over one grid cell
+        W = hyp.shape[-1]
+        rel = torch.where(valid, (hyp - h_gt) / R.abs().view(-1, 1, 1, 1), torch.nan)
+        free = (hyp > lo + 1e-6) & (hyp < hi - 1e-6)  # not clamped
+        both = (free & valid)[..., 1:] & (free & valid)[..., :-1]
+        d = (rel[..., 1:] - rel[..., :-1])[both]
+        assert d.abs().max() <= 0.5 * 2 * (W // 16 + 1) / (W - 1) * 1.01
+    assert worst <= 0.5 + 1e-6 and worst > 0.2  # within |R| / 2^k, k >= 1, and not collapsed onto the GT
+    assert above > 0 and below > 0  # both decisions occur
+    if (~valid).any():  # invalid pixels keep the uniform draw
+        assert ((hyp[~valid] >= lo.min() - 1e-6) & (hyp[~valid] <= hi.max() + 1e-6)).all()
+
+
+def test_stage1_mixed_hypotheses_draw_both_kinds(tiny_batches):
+    batch = tiny_batches[1]
+    gt = ground_truth_pyramid(batch["ref_depth"])
+    cfg = TrainConfig.for_stage(1, stage1_hypothesis="mixed")
+    kinds = set()
+    for k in range(16):
+        hyp = stage1_hypotheses(batch, gt, cfg, torch.Generator().manual_seed(k))
+        for b in range(hyp.shape[0]):
+            kinds.add(bool((hyp[b] == hyp[b].flatten()[0]).all()))  # constant over the image or not
+    assert kinds == {True, False}
+    with pytest.raises(InputError, match="stage1_hypothesis"):
+        TrainConfig.for_stage(1, stage1_hypothesis="gt")
 
 
 def test_stage2_iterates_without_gradient_across_iterations(tiny_batches, monkeypatch):

@@ -24,6 +24,9 @@ STAGE_DEFAULTS: dict[int, dict] = {
 
 SYNTHETIC_KINDS = ("object", "room")
 
+#: Choices of :attr:`TrainConfig.stage1_hypothesis`.
+STAGE1_HYPOTHESES = ("constant", "pixel", "near_gt", "mixed")
+
 #: Fields that decide the data stream and the optimisation: a resumed run must not change them.
 STREAM_FIELDS = (
     "stage", "data", "kinds", "kind_weights", "width", "height", "batch_size", "num_sources", "src_pool",
@@ -72,8 +75,12 @@ class TrainConfig:
     """Loss weights ``lambda_k`` of the quarter, half and full resolution levels."""
 
     stage1_hypothesis: str = "constant"
-    """Stage 1 hypotheses: ``"constant"`` (one ``D_rand`` per sample, as in the paper and Bi3D)
-    or ``"pixel"`` (an independent uniform draw per pixel)."""
+    """Stage 1 hypotheses: ``"constant"`` (one ``D_rand`` per sample, as in the paper and Bi3D),
+    ``"pixel"`` (an independent uniform draw per pixel), ``"near_gt"`` (the GT plus a smooth
+    offset of the size of a late iteration's search interval, ``|R| / 2^k`` with
+    ``k ~ U{1, ..., T-1}``: the decisions that stage 2 has to make, at stage 1's cost of one pass)
+    or ``"mixed"`` (each sample ``"constant"`` or ``"near_gt"`` with probability 1/2). The last two
+    are ours, not the paper's."""
 
     fusion: str = "wnet"
     """Stage 3 fusion of masks and hypotheses: ``"wnet"`` (the paper) or ``"mean"`` (ablation)."""
@@ -201,8 +208,8 @@ class TrainConfig:
                 bad(name, f"must be >= 0, got {getattr(self, name)}")
         if len(self.level_weights) != 3 or any(not (math.isfinite(w) and w >= 0) for w in self.level_weights):
             bad("level_weights", f"must be three non-negative numbers, got {self.level_weights}")
-        if self.stage1_hypothesis not in ("constant", "pixel"):
-            bad("stage1_hypothesis", f"must be 'constant' or 'pixel', got {self.stage1_hypothesis!r}")
+        if self.stage1_hypothesis not in STAGE1_HYPOTHESES:
+            bad("stage1_hypothesis", f"must be one of {', '.join(STAGE1_HYPOTHESES)}, got {self.stage1_hypothesis!r}")
         if self.fusion not in ("wnet", "mean"):
             bad("fusion", f"must be 'wnet' or 'mean', got {self.fusion!r}")
         if not 0.0 < self.prob_eps < 0.5:

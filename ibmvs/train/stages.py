@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from ibmvs import ops
 from ibmvs.geometry import inverse_depth_range
@@ -92,25 +93,50 @@ def _accumulate(acc: LossTerms | None, terms: LossTerms) -> LossTerms:
 
 
 def stage1_loss(model: IBMVS, batch: dict, cfg: TrainConfig, rand: torch.Generator) -> StageLoss:
-    """Stage 1: D-Net on uniform random inverse-depth hypotheses.
-
-    ``H = D_rand`` with ``D_rand ~ U[D_max, D_min]`` per sample, constant over the image (paper,
-    after Bi3D), or per pixel with ``cfg.stage1_hypothesis = "pixel"``; loss on the masks of
-    all ``S`` sources at the three levels. W-Net outputs do not enter the loss.
+    """Stage 1: D-Net on random inverse-depth hypotheses (:func:`stage1_hypotheses`); loss on the
+    masks of all ``S`` sources at the three levels. W-Net outputs do not enter the loss.
     """
     batch = pick_sources(batch, cfg.num_sources, rand)
-    B, S, H, W = check_batch(batch)
+    check_batch(batch)
     gt = ground_truth_pyramid(batch["ref_depth"])
     ctx = _context(model, batch)
-    D_min, D_max, _ = inverse_depth_range(batch["depth_min"].float(), batch["depth_max"].float())
-    # draws for the whole (global) batch, then this rank's slice: DDP steps equal one-process steps
-    offset, total = int(batch.get("sample_offset", 0)), int(batch.get("global_batch", B))
-    shape = (total, 1, 1, 1) if cfg.stage1_hypothesis == "constant" else (total, 1, H, W)
-    u = _uniform(rand, shape, D_min.device)[offset:offset + B]
-    hyp = (D_max.view(-1, 1, 1, 1) + u * (D_min - D_max).view(-1, 1, 1, 1)).expand(B, 1, H, W).contiguous()
+    hyp = stage1_hypotheses(batch, gt, cfg, rand)
     levels = model.decide(ctx, hyp)
     terms = multilevel_loss([lv.masks for lv in levels], hyp, gt, cfg.level_weights, cfg.prob_eps)
     return StageLoss(terms.total, terms.levels)
+
+
+def stage1_hypotheses(batch: dict, gt: GroundTruth, cfg: TrainConfig, rand: torch.Generator) -> torch.Tensor:
+    """The ``[B, 1, H, W]`` hypotheses of a stage-1 step, by ``cfg.stage1_hypothesis``.
+
+    ``"constant"``: ``D_rand ~ U[D_max, D_min]`` per sample, constant over the image (paper, after
+    Bi3D); ``"pixel"``: a draw per pixel; ``"near_gt"``: at valid pixels
+    ``H_gt + u |R| / 2^k`` clamped to the range, ``k ~ U{1, ..., T-1}`` per sample and ``u`` a
+    smooth field in ``[-1, 1]`` (bilinear over a grid of 16-pixel cells), which is where the
+    hypotheses of iteration ``k`` lie when the earlier decisions were right; ``"mixed"``: per
+    sample one of ``"constant"`` and ``"near_gt"``. Invalid pixels keep the uniform draw.
+    Draws are made for the whole (global) batch and then sliced to this rank's samples, so that
+    DDP steps equal one-process steps.
+    """
+    B, _, H, W = check_batch(batch)
+    mode = cfg.stage1_hypothesis
+    D_min, D_max, R = inverse_depth_range(batch["depth_min"].float(), batch["depth_max"].float())
+    offset, total = int(batch.get("sample_offset", 0)), int(batch.get("global_batch", B))
+    mine = slice(offset, offset + B)
+    device = D_min.device
+    u = _uniform(rand, (total, 1, H, W) if mode == "pixel" else (total, 1, 1, 1), device)[mine]
+    hyp = (D_max.view(-1, 1, 1, 1) + u * (D_min - D_max).view(-1, 1, 1, 1)).expand(B, 1, H, W)
+    if mode in ("near_gt", "mixed"):
+        k = torch.randint(1, max(cfg.iterations, 2), (total,), generator=rand)[mine].to(device)
+        smooth = _uniform(rand, (total, 1, H // 16 + 2, W // 16 + 2), device)[mine] * 2 - 1
+        smooth = F.interpolate(smooth, size=(H, W), mode="bilinear", align_corners=True)
+        reach = (R.abs() / 2.0 ** k).view(-1, 1, 1, 1)  # |R| / 2^k
+        near = torch.clamp(gt.inv_depth[-1] + smooth * reach, D_max.view(-1, 1, 1, 1), D_min.view(-1, 1, 1, 1))
+        use = gt.valid[-1]
+        if mode == "mixed":
+            use = use & (_uniform(rand, (total,), device)[mine] < 0.5).view(-1, 1, 1, 1)
+        hyp = torch.where(use, near, hyp)
+    return hyp.contiguous()
 
 
 def stage2_loss(model: IBMVS, batch: dict, cfg: TrainConfig, rand: torch.Generator) -> StageLoss:

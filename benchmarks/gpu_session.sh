@@ -5,7 +5,8 @@
 #   train     three training stages in the foreground (S1_MIN/S2_MIN/S3_MIN minutes each; S1_MIN=0
 #             skips stage 1; carry/init.pt, if present, initialises the first stage run;
 #             carry/resume_s3.pt resumes stage 3 only; S{1,2,3}_BATCH batch sizes (4, 4, 2);
-#             S{1,2,3}_REUSE samples per rendered scene (default REUSE, default 1))
+#             S{1,2,3}_REUSE samples per rendered scene (default REUSE, default 1); S1_HYP the stage-1
+#             hypotheses (constant, the paper's, by default; near_gt or mixed: see TrainConfig), S1_LR its lr)
 #   checks    in the background while training: JIT build of the CUDA ops, the GPU tests
 #             (pytest -m gpu), the one-rank NCCL torchrun check (benchmarks/nccl_check.sh; NCCL_CHECK=0 skips)
 #   accuracy  benchmarks/accuracy.py with the weights just trained
@@ -50,7 +51,7 @@ if has train; then
           --grad-clip 1.0 --val-scenes 0 --ckpt-every 100 --no-progress --log-every 20"
   S1=${S1_MIN:-2.5}; S2=${S2_MIN:-2.2}; S3=${S3_MIN:-1.6}
   R1="--scene-reuse ${S1_REUSE:-${REUSE:-1}}"; R2="--scene-reuse ${S2_REUSE:-${REUSE:-1}}"; R3="--scene-reuse ${S3_REUSE:-${REUSE:-1}}"
-  B1="--batch ${S1_BATCH:-4}"; B2="--batch ${S2_BATCH:-4}"; B3="--batch ${S3_BATCH:-2}"
+  H1="--hypotheses ${S1_HYP:-constant}"; B1="--batch ${S1_BATCH:-4}"; B2="--batch ${S2_BATCH:-4}"; B3="--batch ${S3_BATCH:-2}"
   INIT1=""; [ -f carry/init.pt ] && INIT1="--init carry/init.pt"
   { if [ -f carry/resume_s3.pt ]; then
       stamp "train: stage 3 from carry/resume_s3.pt"
@@ -59,7 +60,7 @@ if has train; then
       INIT2=$INIT1
       if [ "$S1" != 0 ]; then
         stamp "train: stage 1"
-        python3 -m ibmvs_cli train --stage 1 --out $RUN/s1 --max-minutes $S1 $B1 $R1 --lr 2e-4 $INIT1 $COMMON
+        python3 -m ibmvs_cli train --stage 1 --out $RUN/s1 --max-minutes $S1 $B1 $R1 $H1 --lr ${S1_LR:-2e-4} $INIT1 $COMMON
         INIT2="--init $RUN/s1/last.pt"
       fi
       stamp "train: stage 2"

@@ -198,8 +198,10 @@ def test_stage1_near_gt_hypotheses_lie_within_a_late_search_interval(tiny_batche
         assert d.abs().max() <= 0.5 * 2 * (W // 16 + 1) / (W - 1) * 1.01
     assert worst <= 0.5 + 1e-6 and worst > 0.2  # within |R| / 2^k, k >= 1, and not collapsed onto the GT
     assert above > 0 and below > 0  # both decisions occur
-    if (~valid).any():  # invalid pixels keep the uniform draw
-        assert ((hyp[~valid] >= lo.min() - 1e-6) & (hyp[~valid] <= hi.max() + 1e-6)).all()
+    # invalid pixels keep the paper's draw: the constant hypothesis of the same seed
+    assert (~valid).any()
+    constant = stage1_hypotheses(batch, gt, TrainConfig.for_stage(1), torch.Generator().manual_seed(19))
+    assert torch.equal(hyp[~valid], constant[~valid]) and not torch.equal(hyp[valid], constant[valid])
 
 
 def test_stage1_mixed_hypotheses_draw_both_kinds(tiny_batches):

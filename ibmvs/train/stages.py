@@ -97,7 +97,6 @@ def stage1_loss(model: IBMVS, batch: dict, cfg: TrainConfig, rand: torch.Generat
     masks of all ``S`` sources at the three levels. W-Net outputs do not enter the loss.
     """
     batch = pick_sources(batch, cfg.num_sources, rand)
-    check_batch(batch)
     gt = ground_truth_pyramid(batch["ref_depth"])
     ctx = _context(model, batch)
     hyp = stage1_hypotheses(batch, gt, cfg, rand)
@@ -112,7 +111,7 @@ def stage1_hypotheses(batch: dict, gt: GroundTruth, cfg: TrainConfig, rand: torc
     ``"constant"``: ``D_rand ~ U[D_max, D_min]`` per sample, constant over the image (paper, after
     Bi3D); ``"pixel"``: a draw per pixel; ``"near_gt"``: at valid pixels
     ``H_gt + u |R| / 2^k`` clamped to the range, ``k ~ U{1, ..., T-1}`` per sample and ``u`` a
-    smooth field in ``[-1, 1]`` (bilinear over a grid of 16-pixel cells), which is where the
+    smooth field in ``[-1, 1]`` (bilinear over a grid of cells of at most 16 pixels), which is where the
     hypotheses of iteration ``k`` lie when the earlier decisions were right; ``"mixed"``: per
     sample one of ``"constant"`` and ``"near_gt"``. Invalid pixels keep the uniform draw.
     Draws are made for the whole (global) batch and then sliced to this rank's samples, so that

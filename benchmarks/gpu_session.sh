@@ -12,6 +12,8 @@
 #   accuracy  benchmarks/accuracy.py with the weights just trained
 #   opsbench  benchmarks/bench_ops.py (quiet GPU)
 #   bench     benchmarks/bench_depth.py (quiet GPU; BENCH_MIN minutes)
+#   scaling   benchmarks/multi_gpu_scaling.py over 1,2,4,8 GPUs (those present), 48 views at 1984x1312
+#             (SCALE_ARGS: more options; a multi-GPU kind only)
 #   quick     `ibmvs bench` at 1984x1312 bf16: source chunk by size / all sources x NHWC kernel off / on,
 #             then one profiled view with the 25 costliest kernels (QUICK_PROFILE_ENV: its settings;
 #             QUICK_PROFILE=0 skips it; QUICK_RUNS="auto 1,0 0" picks the runs "CHUNK NHWC")
@@ -108,6 +110,13 @@ if has bench; then
   timeout $(( ${BENCH_MIN:-5} * 60 + 60 )) python3 benchmarks/bench_depth.py --out "$LOG" --max-minutes ${BENCH_MIN:-5} ${BENCH_ARGS:-} \
       > "$LOG/bench.log" 2>&1
   stamp "bench: done"; pack
+fi
+if has scaling; then
+  stamp "scaling"
+  timeout ${SCALE_TIMEOUT:-480} python3 benchmarks/multi_gpu_scaling.py --gpus 1,2,4,8 --views 48 --size 1984x1312 --iters 9 \
+      --num-src 4 --dtype bfloat16 --out-dir /tmp/scaling ${SCALE_ARGS:-} > "$LOG/scaling.log" 2>&1
+  cp /tmp/scaling/scaling.json /tmp/scaling/scaling.md "$LOG/" 2>/dev/null
+  stamp "scaling: done"; pack
 fi
 if has quick; then
   stamp "quick"

@@ -31,13 +31,12 @@ import numpy as np
 
 #: NCCL settings the GPU machines require (NVLink multicast off); harmless on the CPU.
 NCCL_ENV = {"NCCL_NVLS_ENABLE": "0", "TORCH_SYMM_MEM_DISABLE_MULTICAST": "1", "NVSHMEM_DISABLE_NVLS": "1"}
-#: torchrun's variables: a run launched from inside another torchrun must not inherit them.
-TORCHRUN_VARS = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "LOCAL_WORLD_SIZE", "GROUP_RANK", "ROLE_RANK",
-                 "MASTER_ADDR", "MASTER_PORT", "TORCHELASTIC_RUN_ID")
 
 
 def _child_env(device: str) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k not in TORCHRUN_VARS}
+    from ibmvs import distributed
+    drop = (*distributed.TORCHRUN_ENV, distributed.FAIL_ENV)  # no inherited rank, no injected fault
+    env = {k: v for k, v in os.environ.items() if k not in drop}
     env.update(NCCL_ENV)
     env.setdefault("PYTHONUNBUFFERED", "1")
     if device == "cpu":
@@ -122,16 +121,16 @@ def main(argv: list[str] | None = None) -> dict:
     py = sys.executable
 
     scene = args.scene
-    if scene is None:
+    if scene is None:  # rendered afresh: a scene left by an earlier call may have another size or view count
         scene = args.out_dir / "scene"
-        if not (scene / "sparse" / "0").is_dir():
-            _run([py, "-m", "ibmvs_cli", "synth", "--out", str(scene), "--kind", args.kind, "--views", str(args.views),
-                  "--size", args.size.lower(), "--seed", str(args.seed), "--device", args.device, "--overwrite"],
-                 env, args.out_dir / "synth.log")
-    width = int(args.size.lower().split("x")[0])
+        shutil.rmtree(scene, ignore_errors=True)
+        _run([py, "-m", "ibmvs_cli", "synth", "--out", str(scene), "--kind", args.kind, "--views", str(args.views),
+              "--size", args.size.lower(), "--seed", str(args.seed), "--device", args.device],
+             env, args.out_dir / "synth.log")
+    longest = max(int(x) for x in args.size.lower().split("x"))  # full resolution: --max-size is the longest side
     recon = ["reconstruct", "--images", str(scene / "images"), "--sparse", str(scene / "sparse" / "0"),
              "--device", args.device, "--iters", str(args.iters), "--num-src", str(args.num_src),
-             "--dtype", args.dtype, "--max-size", str(width), "--no-previews"]
+             "--dtype", args.dtype, "--max-size", str(longest), "--no-previews"]
     if args.weights:
         recon += ["--weights", args.weights]
     recon += shlex.split(args.recon_args)

@@ -45,6 +45,9 @@ T = TypeVar("T")
 
 #: Environment variables that ``torchrun`` sets for every worker and that :func:`init_from_env` needs.
 REQUIRED_ENV = ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT")
+#: Every variable ``torchrun`` sets for its workers: a process that launches ranks itself (a test,
+#: a benchmark) removes them from the children's environment, so no rank inherits its own.
+TORCHRUN_ENV = REQUIRED_ENV + ("LOCAL_RANK", "LOCAL_WORLD_SIZE", "GROUP_RANK", "ROLE_RANK", "TORCHELASTIC_RUN_ID")
 #: Seconds the ranks may wait for each other at a synchronisation point before the run fails.
 TIMEOUT_ENV = "IBMVS_DIST_TIMEOUT"
 DEFAULT_TIMEOUT_S = 7200.0

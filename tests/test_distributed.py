@@ -30,8 +30,7 @@ from ibmvs.train.config import TrainConfig
 from ibmvs.train.loop import FINAL, METRICS, Trainer
 
 TIMEOUT = 150  # seconds for one launched run (a hang fails the test instead of blocking it)
-TORCHRUN_VARS = ("RANK", "WORLD_SIZE", "LOCAL_RANK", "LOCAL_WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT",
-                 "GROUP_RANK", "ROLE_RANK", "TORCHELASTIC_RUN_ID", distributed.FAIL_ENV)
+TORCHRUN_VARS = (*distributed.TORCHRUN_ENV, distributed.FAIL_ENV)
 #: Fusion settings loose enough that random weights give points (the cloud must not be empty).
 RECON_ARGS = ["--iters", "2", "--num-src", "2", "--max-size", "64", "--device", "cpu", "--backend", "torch",
               "--min-views", "1", "--reproj-error", "4", "--depth-error", "0.2", "--no-previews"]

@@ -69,3 +69,10 @@ def test_one_and_two_gloo_ranks_give_the_same_cloud_and_a_table(scaling, tmp_pat
     assert json.loads((out / "scaling.json").read_text())["runs"][1]["ranks"] == 2
     table = (out / "scaling.md").read_text()
     assert "| 2 |" in table and "Skipped" in table and "[2, 2]" in table
+    # a second call into the same folder renders its own scene, not the one left there
+    again = scaling.main(["--device", "cpu", "--gpus", "1", "--views", "3", "--size", "48x64", "--iters", "1",
+                          "--num-src", "2", "--dtype", "float32", "--weights", str(tmp_path / "w.pt"),
+                          "--out-dir", str(out), "--recon-args", "--min-views 1 --reproj-error 4 --depth-error 0.2"])
+    assert again["views"] == 3 and len(list((out / "scene" / "images").iterdir())) == 3
+    summary = json.loads((out / "ranks1" / "workspace" / "ibmvs_summary.json").read_text())
+    assert summary["size"] == [48, 64]  # portrait: --max-size is the longest side, so full resolution

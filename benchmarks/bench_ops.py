@@ -205,8 +205,13 @@ def bench_conv(rows, device, dtype, N, C, Cout, H, W, reps, warmup, with_referen
 def bench_update(rows, device, B, S, H, W, reps, warmup, copy_gbps, with_reference, mask_dtype=torch.float32):
     inv, masks, logits, step = update_inputs(B, S, H, W, device, mask_dtype)
     elt = torch.finfo(mask_dtype).bits // 8
-    cases = [("ext (H_next only)", lambda: _ext.hypothesis_update_fused(inv, masks, logits, step, "wnet", False), False),
-             ("ext (H_next + H_s)", lambda: _ext.hypothesis_update_fused(inv, masks, logits, step, "wnet", True), True)]
+    def ext_update(write_s, vectorize):
+        return lambda: _ext.hypothesis_update_fused(inv, masks, logits, step, "wnet", write_s, vectorize)
+
+    cases = [("ext (H_next only)", ext_update(False, False), False), ("ext (H_next + H_s)", ext_update(True, False), True)]
+    if device.type == "cuda":  # the 4-pixels-per-thread variant (opt-in in the model: IBMVS_VEC_UPDATE)
+        cases += [("ext 4-px (H_next only)", ext_update(False, True), False),
+                  ("ext 4-px (H_next + H_s)", ext_update(True, True), True)]
     if with_reference:
         cases.append(("torch", lambda: ref.hypothesis_update(inv, masks, logits, step, "wnet"), True))
     for name, fn, write_s in cases:

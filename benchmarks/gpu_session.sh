@@ -16,7 +16,8 @@
 #             (SCALE_ARGS: more options; a multi-GPU kind only)
 #   quick     `ibmvs bench` at 1984x1312 bf16: source chunk by size / all sources x NHWC kernel off / on,
 #             then one profiled view with the 25 costliest kernels (QUICK_PROFILE_ENV: its settings;
-#             QUICK_PROFILE=0 skips it; QUICK_RUNS="auto 1,0 0" picks the runs "CHUNK NHWC")
+#             QUICK_PROFILE=0 skips it; QUICK_RUNS="auto 1,0 0" picks the runs "CHUNK NHWC [VEC]";
+#             VEC, the 4-pixels-per-thread update kernel, defaults to NHWC's value)
 # Everything it produces goes under $OUT (logs.tar, weights_fp16.pt).
 set -uo pipefail
 TRAIN_MIN=${1:-6}; shift || true
@@ -121,15 +122,15 @@ fi
 if has quick; then
   stamp "quick"
   IFS=, read -ra RUNS <<< "${QUICK_RUNS:-auto 0,auto 1,0 0,0 1}"
-  for run in "${RUNS[@]}"; do  # source chunk (auto = by image size), NHWC kernel off/on
-    set -- $run; A=""; [ "$1" != auto ] && A="--source-chunk $1"; tag="chunk_$1_nhwc_$2"
-    IBMVS_NHWC_KERNEL=$2 timeout 60 python3 -m ibmvs_cli bench --resolution 1984x1312 --dtype bfloat16 --warmup 1 \
+  for run in "${RUNS[@]}"; do  # source chunk (auto = by image size), NHWC kernel off/on, 4-pixel update (default: as NHWC)
+    set -- $run; A=""; [ "$1" != auto ] && A="--source-chunk $1"; V=${3:-$2}; tag="chunk_$1_nhwc_$2_vec_$V"
+    IBMVS_NHWC_KERNEL=$2 IBMVS_VEC_UPDATE=$V timeout 60 python3 -m ibmvs_cli bench --resolution 1984x1312 --dtype bfloat16 --warmup 1 \
         --repeats 2 --no-profile $A --json > "$LOG/bench_$tag.json" 2> "$LOG/bench_$tag.log"
     python3 -c "import json,sys; r=json.load(open(sys.argv[1])); print(sys.argv[2], r['levers'], 'ms', round(r['time']['view_ms'],1), 'peak GB', round(r['memory']['peak_allocated_bytes']/1e9,2), '<1%', r['accuracy']['under']['1%'])" \
         "$LOG/bench_$tag.json" $tag 2>&1 | tee -a "$LOG/quick.txt"
     pack
   done
-  [ "${QUICK_PROFILE:-1}" = 1 ] && env ${QUICK_PROFILE_ENV:-IBMVS_NHWC_KERNEL=1} timeout 90 python3 -m ibmvs_cli bench --resolution 1984x1312 --dtype bfloat16 \
+  [ "${QUICK_PROFILE:-1}" = 1 ] && env ${QUICK_PROFILE_ENV:-IBMVS_NHWC_KERNEL=1 IBMVS_VEC_UPDATE=1} timeout 90 python3 -m ibmvs_cli bench --resolution 1984x1312 --dtype bfloat16 \
       --warmup 1 --repeats 1 --kernels 25 > "$LOG/bench_profile.txt" 2>&1
   stamp "quick: done"; pack
 fi

@@ -41,7 +41,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("need_src"), py::arg("need_weight"), py::arg("need_bias"));
   m.def("hypothesis_update", &ibmvs::hypothesis_update, "(H_next [B,1,H,W], H_s [B,S,H,W] or None)",
         py::arg("inv_depth"), py::arg("masks"), py::arg("weights_logit"), py::arg("step"), py::arg("fusion"),
-        py::arg("write_per_source"));
+        py::arg("write_per_source"), py::arg("vectorize") = false);
   m.def("entropy_forward", &ibmvs::entropy_forward, "Binary entropy of clamped masks", py::arg("masks"),
         py::arg("eps"));
   m.def("entropy_backward", &ibmvs::entropy_backward, "grad * dE/dmasks", py::arg("grad"), py::arg("masks"),

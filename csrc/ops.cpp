@@ -168,7 +168,7 @@ std::vector<at::Tensor> epipolar_deform_conv_backward(const at::Tensor& grad_out
 
 std::vector<at::Tensor> hypothesis_update(const at::Tensor& inv_depth, const at::Tensor& masks,
                                           const std::optional<at::Tensor>& weights_logit, const at::Tensor& step,
-                                          const std::string& fusion, bool write_per_source) {
+                                          const std::string& fusion, bool write_per_source, bool vectorize) {
   const char* op = "hypothesis_update";
   TORCH_CHECK(fusion == "wnet" || fusion == "mean", op, ": unknown fusion mode '", fusion,
               "' (expected 'wnet' or 'mean')");
@@ -215,7 +215,7 @@ std::vector<at::Tensor> hypothesis_update(const at::Tensor& inv_depth, const at:
   if (B * H * W > 0) {
     if (h.is_cuda()) {
 #ifdef IBMVS_WITH_CUDA
-      hypothesis_update_cuda(h, m, logits, st, fused, per_source);
+      hypothesis_update_cuda(h, m, logits, st, fused, per_source, vectorize);
 #else
       TORCH_CHECK(false, op, ": the ibmvs extension was built without CUDA support");
 #endif

@@ -11,6 +11,9 @@
 //   step           [B]           R / 2^(t+1) per view.
 //   fusion         "wnet" or "mean".
 //   write_per_source  whether to also write H_s (else the second result is undefined / None).
+//   vectorize      CUDA, float32 results from 32/16-bit masks: 4 pixels per thread with 8/16-byte
+//                  loads and stores where H*W % 4 == 0 and the tensors are aligned (same results;
+//                  ignored on the CPU and for float64).
 // Returns {H' [B, 1, H, W], H_s [B, S, H, W]} in float32 (float64 when inv_depth is float64).
 //
 // entropy: E = -(b log b + (1 - b) log(1 - b)) with b = clamp(m, eps, 1 - eps), elementwise, in
@@ -30,7 +33,7 @@ namespace ibmvs {
 // Device-dispatching entry points (ops.cpp).
 std::vector<at::Tensor> hypothesis_update(const at::Tensor& inv_depth, const at::Tensor& masks,
                                           const std::optional<at::Tensor>& weights_logit, const at::Tensor& step,
-                                          const std::string& fusion, bool write_per_source);
+                                          const std::string& fusion, bool write_per_source, bool vectorize = false);
 at::Tensor entropy_forward(const at::Tensor& masks, double eps);
 at::Tensor entropy_backward(const at::Tensor& grad, const at::Tensor& masks, double eps);
 std::vector<at::Tensor> sigmoid_entropy(const at::Tensor& logits, double eps);
@@ -46,7 +49,8 @@ void sigmoid_entropy_cpu(const at::Tensor& logits, double eps, at::Tensor& masks
 
 #ifdef IBMVS_WITH_CUDA
 void hypothesis_update_cuda(const at::Tensor& h, const at::Tensor& masks, const at::Tensor& logits,
-                            const at::Tensor& step, at::Tensor& out_fused, at::Tensor& out_per_source);
+                            const at::Tensor& step, at::Tensor& out_fused, at::Tensor& out_per_source,
+                            bool vectorize);
 void entropy_forward_cuda(const at::Tensor& masks, double eps, at::Tensor& out);
 void entropy_backward_cuda(const at::Tensor& grad, const at::Tensor& masks, double eps, at::Tensor& out);
 void sigmoid_entropy_cuda(const at::Tensor& logits, double eps, at::Tensor& masks, at::Tensor& ent);

@@ -11,6 +11,8 @@
 #include <c10/cuda/CUDAStream.h>
 
 #include <algorithm>
+#include <cstdint>
+#include <type_traits>
 
 #include "epipolar_geometry.h"
 #include "update_entropy.h"
@@ -20,7 +22,26 @@ namespace {
 
 constexpr int kThreads = 256;
 
-template <typename in_t, typename acc_t, bool MEAN, bool WRITE_S>
+// VEC consecutive values of one thread, loaded and stored as one aligned access (16 bytes for
+// 4 x float32, 8 bytes for 4 x float16 / bfloat16).
+template <typename T, int VEC>
+struct alignas(sizeof(T) * VEC) Pack {
+  T v[VEC];
+};
+
+template <typename T, int VEC>
+__device__ __forceinline__ Pack<T, VEC> load_pack(const T* p) {
+  return *reinterpret_cast<const Pack<T, VEC>*>(p);
+}
+
+template <typename T, int VEC>
+__device__ __forceinline__ void store_pack(T* p, const Pack<T, VEC>& x) {
+  *reinterpret_cast<Pack<T, VEC>*>(p) = x;
+}
+
+// One thread per VEC consecutive pixels (VEC > 1 only when HW % VEC == 0 and every pointer is
+// aligned to its pack, checked by the host), so each load of a warp is one wide coalesced access.
+template <typename in_t, typename acc_t, bool MEAN, bool WRITE_S, int VEC>
 __global__ void __launch_bounds__(kThreads)
     update_kernel(const acc_t* __restrict__ h,         // [B, HW]
                   const in_t* __restrict__ masks,      // [B, S, HW]
@@ -28,50 +49,51 @@ __global__ void __launch_bounds__(kThreads)
                   const acc_t* __restrict__ step,      // [B]
                   acc_t* __restrict__ fused,           // [B, HW]
                   acc_t* __restrict__ per_source,      // [B, S, HW] (written if WRITE_S)
-                  int S, int64_t HW) {                 // grid (pixel blocks, B)
+                  int S, int64_t HW) {                 // grid (pixel blocks of kThreads * VEC, B)
   const int b = blockIdx.y;
-  const int64_t pix = int64_t(blockIdx.x) * blockDim.x + threadIdx.x;
+  const int64_t pix = (int64_t(blockIdx.x) * blockDim.x + threadIdx.x) * VEC;
   if (pix >= HW) return;
-  const acc_t hv = h[int64_t(b) * HW + pix];
+  const Pack<acc_t, VEC> hv = load_pack<acc_t, VEC>(h + int64_t(b) * HW + pix);
   const acc_t st = step[b];
   const int64_t base = int64_t(b) * S * HW + pix;
-  const in_t* m = masks + base;
-  acc_t result;
-  if (MEAN) {
-    acc_t sum = 0;
+  // per pixel: running max of -w, softmax normaliser, weighted sum (MEAN: plain sum in a)
+  acc_t mx[VEC], z[VEC], a[VEC];
 #pragma unroll 4
-    for (int s = 0; s < S; ++s) {
-      const acc_t hs = hv - st * (acc_t(2) * static_cast<acc_t>(m[s * HW]) - acc_t(1));
-      if (WRITE_S) per_source[base + s * HW] = hs;
-      sum += hs;
+  for (int s = 0; s < S; ++s) {
+    const Pack<in_t, VEC> mv = load_pack<in_t, VEC>(masks + base + s * HW);
+    Pack<acc_t, VEC> hs;
+#pragma unroll
+    for (int i = 0; i < VEC; ++i) hs.v[i] = hv.v[i] - st * (acc_t(2) * static_cast<acc_t>(mv.v[i]) - acc_t(1));
+    if (WRITE_S) store_pack<acc_t, VEC>(per_source + base + s * HW, hs);
+    if (MEAN) {
+#pragma unroll
+      for (int i = 0; i < VEC; ++i) a[i] = s == 0 ? hs.v[i] : a[i] + hs.v[i];
+      continue;
     }
-    result = sum / acc_t(S);
-  } else {
-    const in_t* w = logits + base;
-    acc_t mx = 0, z = 0, a = 0;
-#pragma unroll 4
-    for (int s = 0; s < S; ++s) {
-      const acc_t hs = hv - st * (acc_t(2) * static_cast<acc_t>(m[s * HW]) - acc_t(1));
-      if (WRITE_S) per_source[base + s * HW] = hs;
-      const acc_t x = -static_cast<acc_t>(w[s * HW]);
+    const Pack<in_t, VEC> wv = load_pack<in_t, VEC>(logits + base + s * HW);
+#pragma unroll
+    for (int i = 0; i < VEC; ++i) {
+      const acc_t x = -static_cast<acc_t>(wv.v[i]);
       if (s == 0) {
-        mx = x;
-        z = 1;
-        a = hs;
-      } else if (x > mx) {
-        const acc_t r = exp(mx - x);
-        z = z * r + acc_t(1);
-        a = a * r + hs;
-        mx = x;
+        mx[i] = x;
+        z[i] = 1;
+        a[i] = hs.v[i];
+      } else if (x > mx[i]) {
+        const acc_t r = exp(mx[i] - x);
+        z[i] = z[i] * r + acc_t(1);
+        a[i] = a[i] * r + hs.v[i];
+        mx[i] = x;
       } else {
-        const acc_t e = exp(x - mx);
-        z += e;
-        a += e * hs;
+        const acc_t e = exp(x - mx[i]);
+        z[i] += e;
+        a[i] += e * hs.v[i];
       }
     }
-    result = a / z;
   }
-  fused[int64_t(b) * HW + pix] = result;
+  Pack<acc_t, VEC> result;
+#pragma unroll
+  for (int i = 0; i < VEC; ++i) result.v[i] = MEAN ? a[i] / acc_t(S) : a[i] / z[i];
+  store_pack<acc_t, VEC>(fused + int64_t(b) * HW + pix, result);
 }
 
 template <typename scalar_t, typename acc_t>
@@ -109,32 +131,53 @@ unsigned elementwise_blocks(int64_t n) {
   return unsigned(std::min<int64_t>((n + kThreads - 1) / kThreads, int64_t(1) << 20));
 }
 
+bool aligned_to(const void* p, size_t bytes) { return reinterpret_cast<uintptr_t>(p) % bytes == 0; }
+
 }  // namespace
 
 void hypothesis_update_cuda(const at::Tensor& h, const at::Tensor& masks, const at::Tensor& logits,
-                            const at::Tensor& step, at::Tensor& out_fused, at::Tensor& out_per_source) {
+                            const at::Tensor& step, at::Tensor& out_fused, at::Tensor& out_per_source,
+                            bool vectorize) {
   const c10::cuda::CUDAGuard guard(h.device());
   const int64_t B = masks.size(0), S = masks.size(1), HW = masks.size(2) * masks.size(3);
   TORCH_CHECK(B <= 65535, "hypothesis_update (CUDA): at most 65535 views per call, got ", B);
   const bool mean = !logits.defined();
   const bool write_s = out_per_source.defined();
-  const dim3 grid(unsigned((HW + kThreads - 1) / kThreads), unsigned(B));
   cudaStream_t stream = c10::cuda::getCurrentCUDAStream();
   AT_DISPATCH_FLOATING_TYPES(h.scalar_type(), "hypothesis_update_cuda", [&] {
     using acc_t = scalar_t;
     AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, masks.scalar_type(), "hypothesis_update_cuda_in", [&] {
       using in_t = scalar_t;
-      auto launch = [&](auto kernel) {
-        kernel<<<grid, kThreads, 0, stream>>>(h.data_ptr<acc_t>(), masks.data_ptr<in_t>(),
-                                              mean ? nullptr : logits.data_ptr<in_t>(), step.data_ptr<acc_t>(),
-                                              out_fused.data_ptr<acc_t>(),
-                                              write_s ? out_per_source.data_ptr<acc_t>() : nullptr, int(S), HW);
+      constexpr int kVec = 4;
+      const acc_t* h_p = h.data_ptr<acc_t>();
+      const in_t* m_p = masks.data_ptr<in_t>();
+      const in_t* w_p = mean ? nullptr : logits.data_ptr<in_t>();
+      acc_t* f_p = out_fused.data_ptr<acc_t>();
+      acc_t* s_p = write_s ? out_per_source.data_ptr<acc_t>() : nullptr;
+      const size_t acc_pack = sizeof(acc_t) * kVec, in_pack = sizeof(in_t) * kVec;
+      const bool vec = vectorize && HW % kVec == 0 && aligned_to(h_p, acc_pack) && aligned_to(f_p, acc_pack) &&
+                       aligned_to(m_p, in_pack) && (mean || aligned_to(w_p, in_pack)) &&
+                       (!write_s || aligned_to(s_p, acc_pack));
+      auto launch = [&](auto kernel, int width) {
+        const int64_t threads = (HW + width - 1) / width;
+        const dim3 grid(unsigned((threads + kThreads - 1) / kThreads), unsigned(B));
+        kernel<<<grid, kThreads, 0, stream>>>(h_p, m_p, w_p, step.data_ptr<acc_t>(), f_p, s_p, int(S), HW);
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       };
-      if (mean && write_s) launch(update_kernel<in_t, acc_t, true, true>);
-      else if (mean) launch(update_kernel<in_t, acc_t, true, false>);
-      else if (write_s) launch(update_kernel<in_t, acc_t, false, true>);
-      else launch(update_kernel<in_t, acc_t, false, false>);
+      // float64 results or masks (tests, gradcheck) stay one pixel per thread
+      if constexpr (std::is_same<acc_t, float>::value && !std::is_same<in_t, double>::value) {
+        if (vec) {
+          if (mean && write_s) launch(update_kernel<in_t, acc_t, true, true, kVec>, kVec);
+          else if (mean) launch(update_kernel<in_t, acc_t, true, false, kVec>, kVec);
+          else if (write_s) launch(update_kernel<in_t, acc_t, false, true, kVec>, kVec);
+          else launch(update_kernel<in_t, acc_t, false, false, kVec>, kVec);
+          return;
+        }
+      }
+      if (mean && write_s) launch(update_kernel<in_t, acc_t, true, true, 1>, 1);
+      else if (mean) launch(update_kernel<in_t, acc_t, true, false, 1>, 1);
+      else if (write_s) launch(update_kernel<in_t, acc_t, false, true, 1>, 1);
+      else launch(update_kernel<in_t, acc_t, false, false, 1>, 1);
     });
   });
 }

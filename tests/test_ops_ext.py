@@ -212,6 +212,8 @@ def test_cpu_hypothesis_update_matches_reference(ext, fusion, dtype, tol):
     fused, none = ext.hypothesis_update_fused(inv, masks, logits_arg, step, fusion, write_per_source=False)
     assert none is None
     assert torch.equal(fused, h_ext)
+    fused_vec, _ = ext.hypothesis_update_fused(inv, masks, logits_arg, step, fusion, vectorize=True)
+    assert torch.equal(fused_vec, h_ext)  # a CUDA-only variant: the CPU kernel ignores it
     for backend in ("torch", "ext"):  # the dispatcher's per_source=False: the same H^{t+1}, no H_s
         h_only, no_hs = ops.hypothesis_update(inv, masks, logits_arg, step, fusion, per_source=False, backend=backend)
         assert no_hs is None
@@ -485,7 +487,9 @@ def test_cuda_deform_conv_noncontiguous_and_float64(ext):
 @pytest.mark.gpu
 @pytest.mark.parametrize("fusion", ["wnet", "mean"])
 @pytest.mark.parametrize("mask_dtype", [torch.float32, torch.float16, torch.bfloat16])
-def test_cuda_update_and_entropy_match_reference(ext, fusion, mask_dtype):
+@pytest.mark.parametrize("vectorize", [False, True])
+def test_cuda_update_and_entropy_match_reference(ext, fusion, mask_dtype, vectorize):
+    """37x53 pixels: the one-pixel kernel whatever ``vectorize`` says; 32x48 below: the 4-pixel one."""
     if not _cuda_ok():
         pytest.skip("the extension has no CUDA kernels")
     inv, masks, logits, step = make_update(B=2, S=4, H=37, W=53)
@@ -496,12 +500,35 @@ def test_cuda_update_and_entropy_match_reference(ext, fusion, mask_dtype):
     assert_close_scaled(h_ext, h_ref, 1e-6, "H_next CUDA")
     assert_close_scaled(hs_ext, hs_ref, 1e-6, "H_s CUDA")
     fused, none = ext.hypothesis_update_fused(inv.cuda(), masks.cuda(), None if lg is None else lg.cuda(), step.cuda(),
-                                              fusion)
+                                              fusion, vectorize=vectorize)
     assert none is None and torch.equal(fused, h_ext)
+    _check_cuda_update_4_pixels(ext, fusion, mask_dtype, vectorize)
     m = masks.float().clamp(0.01, 0.99).to(mask_dtype)  # away from the float16 clamp bound
     e_ext = ext.entropy(m.cuda())
     assert e_ext.dtype == mask_dtype
     assert_close_scaled(e_ext, ref.entropy(m.double()), {torch.float32: 1e-6}.get(mask_dtype, 1e-2), "entropy CUDA")
+
+
+def _check_cuda_update_4_pixels(ext, fusion, mask_dtype, vectorize):
+    """The update on 32x48 views (a multiple of 4 pixels), with aligned tensors and with masks
+    that start 2 elements into their storage (not aligned to a 4-element pack: the one-pixel kernel)."""
+    inv, masks, logits, step = make_update(B=3, S=3, H=32, W=48)
+    masks, logits = masks.to(mask_dtype), logits.to(mask_dtype)
+    lg = logits if fusion == "wnet" else None
+    h_ref, hs_ref = ref.hypothesis_update(inv, masks, lg, step, fusion)
+    gpu = [inv.cuda(), masks.cuda(), None if lg is None else lg.cuda(), step.cuda()]
+    for write_s in (False, True):
+        h_ext, hs_ext = ext.hypothesis_update_fused(*gpu, fusion, write_per_source=write_s, vectorize=vectorize)
+        assert_close_scaled(h_ext, h_ref, 1e-6, f"H_next CUDA 32x48 vectorize={vectorize}")
+        if write_s:
+            assert_close_scaled(hs_ext, hs_ref, 1e-6, f"H_s CUDA 32x48 vectorize={vectorize}")
+    shifted = torch.empty(masks.numel() + 2, dtype=mask_dtype, device="cuda")[2:].view(masks.shape)
+    shifted.copy_(gpu[1])
+    assert shifted.is_contiguous() and shifted.data_ptr() % (4 * shifted.element_size()) != 0
+    h_ext, hs_ext = ext.hypothesis_update_fused(gpu[0], shifted, gpu[2], gpu[3], fusion, write_per_source=True,
+                                                vectorize=vectorize)
+    assert_close_scaled(h_ext, h_ref, 1e-6, "H_next CUDA, unaligned masks")
+    assert_close_scaled(hs_ext, hs_ref, 1e-6, "H_s CUDA, unaligned masks")
 
 
 # ----------------------------------------------------------------------------------- model level
@@ -522,11 +549,13 @@ def _look_at(center, target):
     pytest.param("cuda", True, True, marks=[cuda, pytest.mark.gpu])])
 def test_model_backend_ext_matches_torch(ext, device, fast, nhwc, monkeypatch):
     """ext vs torch on a full forward pass; ``fast``: the ext run as reconstruct runs it on a GPU
-    (channels-last network and features, one source per batch); ``nhwc``: with the NHWC kernel on."""
+    (channels-last network and features, one source per batch); ``nhwc``: with the opt-in CUDA
+    kernels on (the NHWC deformable convolution and the 4-pixels-per-thread update)."""
     if device == "cuda" and not _cuda_ok():
         pytest.skip("the extension has no CUDA kernels")
     if nhwc:
         monkeypatch.setenv("IBMVS_NHWC_KERNEL", "1")
+        monkeypatch.setenv("IBMVS_VEC_UPDATE", "1")
     tf32 = torch.backends.cudnn.allow_tf32
     torch.backends.cudnn.allow_tf32 = False  # the two runs' convolutions may use different algorithms
     try:

@@ -14,7 +14,8 @@ The kernels live in ``csrc/`` at the repository root. They are loaded lazily, on
 Environment switches: ``IBMVS_NO_JIT=1`` skips step 2; ``IBMVS_FORCE_CUDA=1`` builds the CUDA
 kernels in step 2 even without a visible GPU; ``IBMVS_NO_CUDA=1`` builds them never;
 ``IBMVS_JIT_VERBOSE=1`` shows the compiler's output; ``IBMVS_NHWC_KERNEL=1`` sends channels-last
-CUDA features to the NHWC forward kernel (see :func:`nhwc_kernel_enabled`).
+CUDA features to the NHWC forward kernel (see :func:`nhwc_kernel_enabled`); ``IBMVS_VEC_UPDATE=1``
+runs the CUDA hypothesis update 4 pixels per thread (see :func:`vectorized_update_enabled`).
 
 Every op checks shapes, dtypes and devices in Python first (``ValueError`` for shapes and
 devices, ``TypeError`` for dtypes, one line each) and then runs the kernels; the deformable
@@ -380,6 +381,15 @@ def _check_update(inv_depth, masks, weights_logit, step, fusion) -> None:
         raise ValueError(f"{op}: step must have B = {B} entries (or 1), got shape {list(step.shape)}")
 
 
+def vectorized_update_enabled() -> bool:
+    """Whether the CUDA update runs 4 pixels per thread with wide loads (``IBMVS_VEC_UPDATE=1``).
+
+    Off by default: that kernel variant compiles (CI) and has GPU tests, but they have not yet
+    run on a GPU; until they have, the one-pixel-per-thread kernel verified there is used.
+    """
+    return _env("IBMVS_VEC_UPDATE")
+
+
 def hypothesis_update_fused(
     inv_depth: torch.Tensor,
     masks: torch.Tensor,
@@ -387,17 +397,21 @@ def hypothesis_update_fused(
     step: torch.Tensor,
     fusion: str = "wnet",
     write_per_source: bool = False,
+    vectorize: bool | None = None,
 ):
     """The compiled update; ``write_per_source=False`` skips writing ``H_s`` (returned as None).
 
     Same arguments and results as :func:`ibmvs.ops._torch_impl.hypothesis_update`, forward only.
+    ``vectorize``: the CUDA kernel's 4-pixels-per-thread variant (same results; used where the
+    pixel count is a multiple of 4 and the tensors are aligned); None: :func:`vectorized_update_enabled`.
     """
     _check_update(inv_depth, masks, weights_logit, step, fusion)
     lib = _lib(inv_depth.device)
     logits = weights_logit if fusion == "wnet" else None
+    vec = vectorized_update_enabled() if vectorize is None else bool(vectorize)
     fused, per_source = lib.hypothesis_update(inv_depth.detach(), masks.detach(),
                                               None if logits is None else logits.detach(), step.detach(), fusion,
-                                              bool(write_per_source))
+                                              bool(write_per_source), vec)
     return fused, per_source
 
 

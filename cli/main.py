@@ -57,6 +57,10 @@ def cli(ctx, debug):
     """IB-MVS: dense multi-view stereo from a calibrated (COLMAP) photo collection."""
     ctx.ensure_object(dict)
     ctx.obj["debug"] = debug
+    if ctx.invoked_subcommand is not None:  # not for --help: it would import torch
+        from ibmvs.device import keep_freed_host_memory
+
+        keep_freed_host_memory()  # CPU inference reuses its freed buffers instead of faulting them in again
 
 
 def main(argv=None):

@@ -17,26 +17,13 @@ def _parse_size(text: str) -> tuple[int, int]:
     return int(m.group(1)), int(m.group(2))
 
 
-def _resolve_device(name: str) -> str:
-    import torch
-
-    name = name.lower()
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name not in ("cpu", "cuda"):
-        raise InputError(f"--device: expected auto, cpu or cuda, not {name!r}")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise InputError("--device cuda: CUDA is not available on this machine")
-    return name
-
-
 @click.command("synth")
 @click.option("--out", "out", required=True, type=click.Path(file_okay=True, dir_okay=True), help="Output folder (created).")
 @click.option("--kind", default="object", show_default=True, help="object (DTU-like ring) or room (ETH3D-like).")
 @click.option("--views", default=10, show_default=True, type=int, help="Number of views.")
 @click.option("--size", default="640x480", show_default=True, help="Image size WIDTHxHEIGHT.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Scene seed (>= 0).")
-@click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
+@click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda or cuda:N.")
 @click.option("--supersample", default=1, show_default=True, type=int, help="Colour rays per pixel side (anti-aliasing).")
 @click.option("--overwrite", is_flag=True, help="Write into a non-empty output folder.")
 def command(out, kind, views, size, seed, device, supersample, overwrite):
@@ -52,7 +39,9 @@ def command(out, kind, views, size, seed, device, supersample, overwrite):
         raise InputError(f"{out_dir}: --out exists and is not a folder")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not overwrite:
         raise InputError(f"{out_dir}: --out is not empty (pass --overwrite to write into it)")
-    dev = _resolve_device(device)
+    from ibmvs.device import resolve_device
+
+    dev = resolve_device(device.lower())
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:

@@ -48,6 +48,7 @@ import numpy as np
 import torch
 
 from ibmvs import __version__, ops
+from ibmvs.device import resolve_device
 from ibmvs.errors import InputError
 from ibmvs.eval.depth import DEFAULT_THRESHOLDS, depth_metrics, threshold_label
 from ibmvs.geometry import camera_center, relative_pose, transform
@@ -176,13 +177,6 @@ def parse_resolution(text: str) -> tuple[int, int]:
     except ValueError:
         raise InputError(f"--resolution: expected WIDTHxHEIGHT such as 1984x1312, got {text!r}") from None
     return W, H
-
-
-def resolve_device(name: str) -> torch.device:
-    """``auto`` / ``cpu`` / ``cuda[:N]`` -> a device that exists (:class:`InputError` otherwise)."""
-    from ibmvs.reconstruct.pipeline import resolve_device as _resolve
-
-    return _resolve(name)
 
 
 # --------------------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from ibmvs import __version__, distributed, ops
+from ibmvs.device import resolve_device
 from ibmvs.errors import InputError
 from ibmvs.fusion import FusionConfig, fuse_point_cloud, normals_from_depth
 from ibmvs.io.atomic import atomic_write_text
@@ -26,23 +27,6 @@ from ibmvs.reconstruct.views import make_work_views, undistorted_sizes, working_
 from ibmvs.reconstruct.workspace import Workspace
 from ibmvs.scene import Scene
 from ibmvs.view_selection import ViewSelectionConfig, geometric_sources, plan_views
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(name)
-    except RuntimeError:
-        raise InputError(f"--device {name!r}: expected auto, cpu, cuda or cuda:N") from None
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise InputError(f"--device {name}: CUDA is not available on this machine (use --device cpu)")
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise InputError(f"--device {name}: only {torch.cuda.device_count()} CUDA device(s)")
-    elif dev.type != "cpu":
-        raise InputError(f"--device {name!r}: expected auto, cpu, cuda or cuda:N")
-    return dev
 
 
 def check_writable(out: Path, workspace: Path) -> None:

@@ -35,6 +35,7 @@ from typing import Callable
 import torch
 
 from ibmvs import distributed
+from ibmvs.device import resolve_device
 from ibmvs.data.datasets import SyntheticDataset, collate, mix_seed, open_dataset
 from ibmvs.errors import InputError
 from ibmvs.io.atomic import atomic_write_text
@@ -49,15 +50,6 @@ LAST, FINAL, CONFIG, METRICS = "last.pt", "final.pt", "config.json", "metrics.js
 
 
 # ------------------------------------------------------------------------------------ pieces
-def resolve_device(name: str) -> torch.device:
-    """``"auto"`` -> CUDA when available, else the CPU; InputError for an unavailable CUDA."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError(f"--device {name}: CUDA is not available on this machine")
-    return torch.device(name)
-
-
 def build_model(cfg: TrainConfig) -> IBMVS:
     """A fresh network (initialised from ``cfg.seed``) or the weights of ``cfg.init``, in train mode.
 
@@ -465,5 +457,5 @@ class Trainer:
 
 __all__ = [
     "Trainer", "BatchStream", "Progress", "build_model", "build_optimizer", "build_dataset", "step_generator",
-    "learning_rate", "resolve_device", "LAST", "FINAL", "CONFIG", "METRICS",
+    "learning_rate", "LAST", "FINAL", "CONFIG", "METRICS",
 ]

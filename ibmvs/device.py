@@ -4,7 +4,7 @@ that CPU inference wants.
 CPU inference allocates and frees activation buffers of tens to hundreds of MB for every layer.
 glibc serves blocks that large with ``mmap`` and returns them with ``munmap`` on free, so every
 layer of every iteration faults its buffers in again page by page: on the 2-core development
-machine that was 46 of 128 CPU-seconds of a 640x480 view (benchmarks/README.md).
+machine that was 49.5 of 132 CPU-seconds of a 640x480 view (benchmarks/README.md).
 :func:`keep_freed_host_memory` makes glibc keep freed memory for reuse instead.
 """
 from __future__ import annotations

@@ -49,6 +49,7 @@ import torch.nn.functional as F
 
 from ibmvs.baselines import plane_sweep_depth
 from ibmvs.data.datasets import TRAIN_SEED_BASE, VALIDATION_SEEDS, synthetic_sample
+from ibmvs.device import keep_freed_host_memory
 from ibmvs.errors import IbmvsError, InputError
 from ibmvs.eval.depth import depth_metrics
 from ibmvs.geometry import scale_intrinsics
@@ -405,6 +406,7 @@ def run(cfg: AccuracyConfig, command: str = "") -> dict:
 @click.option("--out-dir", default=AccuracyConfig.out_dir, show_default=True, help="Folder of the result file.")
 def main(weights, device, scenes, max_minutes, quick, planes, kinds, no_motorcycle, tag, out_dir):
     """Accuracy of IB-MVS vs. a plane-sweep baseline on held-out synthetic scenes and the Middlebury motorcycle."""
+    keep_freed_host_memory()  # as the ibmvs command (matters on the CPU)
     cfg = AccuracyConfig(weights=weights, device=device, max_minutes=max_minutes, quick=quick, tag=tag, out_dir=out_dir,
                          kinds=tuple(k.strip() for k in kinds.split(",") if k.strip()), motorcycle=not no_motorcycle)
     if quick:

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from ibmvs.data.synthetic import SynthConfig, generate_scene
+from ibmvs.device import keep_freed_host_memory
 from ibmvs.eval.decisions import decision_trace, pool_traces
 from ibmvs.eval.depth import depth_metrics
 from ibmvs.geometry import relative_pose
@@ -32,6 +33,7 @@ SEEDS = (500, 501, 502)
 @click.option("--trace", is_flag=True, help="Also report the decisions of every iteration against the GT.")
 def main(checkpoint, fusion, size, trace):
     torch.set_num_threads(1)
+    keep_freed_host_memory()  # as the ibmvs command: CPU inference reuses freed buffers
     width, height = (int(x) for x in size.lower().split("x"))
     model = load_model(checkpoint)
     if fusion != "checkpoint":

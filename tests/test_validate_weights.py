@@ -1,0 +1,40 @@
+"""benchmarks/validate_weights.py's --sharpen experiment: what the update receives instead of B."""
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+import ibmvs.ops
+from ibmvs.ops import _torch_impl as ref
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "validate_weights.py"
+
+
+@pytest.fixture
+def script(monkeypatch):
+    monkeypatch.setattr(ibmvs.ops, "hypothesis_update", ibmvs.ops.hypothesis_update)  # restored afterwards
+    spec = importlib.util.spec_from_file_location("validate_weights", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize("k", [2.0, math.inf])
+def test_sharpen_replaces_the_masks_of_the_update(script, k):
+    g = torch.Generator().manual_seed(0)
+    inv = 0.2 + torch.rand(1, 1, 6, 5, generator=g, dtype=torch.float64)
+    masks = torch.rand(1, 3, 6, 5, generator=g, dtype=torch.float64)
+    logits = torch.randn(1, 3, 6, 5, generator=g, dtype=torch.float64)
+    step = torch.tensor([-0.1], dtype=torch.float64)
+    script.sharpen_update_masks(k)
+    h, _ = ibmvs.ops.hypothesis_update(inv, masks, logits, step, "wnet", backend="torch")
+    # independent form: sigmoid(k logit b) = b^k / (b^k + (1 - b)^k); k = inf: the hard decision
+    sharp = (masks > 0.5).double() if math.isinf(k) else masks**k / (masks**k + (1 - masks) ** k)
+    expected, _ = ref.hypothesis_update(inv, sharp, logits, step, "wnet")
+    torch.testing.assert_close(h, expected, rtol=1e-9, atol=1e-12)
+    unsharpened, _ = ref.hypothesis_update(inv, masks, logits, step, "wnet")
+    assert (h - unsharpened).abs().max() > 1e-3  # it did change something

@@ -158,26 +158,20 @@ void hypothesis_update_cuda(const at::Tensor& h, const at::Tensor& masks, const 
       const bool vec = vectorize && HW % kVec == 0 && aligned_to(h_p, acc_pack) && aligned_to(f_p, acc_pack) &&
                        aligned_to(m_p, in_pack) && (mean || aligned_to(w_p, in_pack)) &&
                        (!write_s || aligned_to(s_p, acc_pack));
-      auto launch = [&](auto kernel, int width) {
-        const int64_t threads = (HW + width - 1) / width;
+      auto launch = [&](auto vec_width) {  // std::integral_constant<int, VEC>
+        constexpr int V = decltype(vec_width)::value;
+        const int64_t threads = (HW + V - 1) / V;
         const dim3 grid(unsigned((threads + kThreads - 1) / kThreads), unsigned(B));
+        auto kernel = mean ? (write_s ? update_kernel<in_t, acc_t, true, true, V> : update_kernel<in_t, acc_t, true, false, V>)
+                           : (write_s ? update_kernel<in_t, acc_t, false, true, V> : update_kernel<in_t, acc_t, false, false, V>);
         kernel<<<grid, kThreads, 0, stream>>>(h_p, m_p, w_p, step.data_ptr<acc_t>(), f_p, s_p, int(S), HW);
         C10_CUDA_KERNEL_LAUNCH_CHECK();
       };
-      // float64 results or masks (tests, gradcheck) stay one pixel per thread
-      if constexpr (std::is_same<acc_t, float>::value && !std::is_same<in_t, double>::value) {
-        if (vec) {
-          if (mean && write_s) launch(update_kernel<in_t, acc_t, true, true, kVec>, kVec);
-          else if (mean) launch(update_kernel<in_t, acc_t, true, false, kVec>, kVec);
-          else if (write_s) launch(update_kernel<in_t, acc_t, false, true, kVec>, kVec);
-          else launch(update_kernel<in_t, acc_t, false, false, kVec>, kVec);
-          return;
-        }
-      }
-      if (mean && write_s) launch(update_kernel<in_t, acc_t, true, true, 1>, 1);
-      else if (mean) launch(update_kernel<in_t, acc_t, true, false, 1>, 1);
-      else if (write_s) launch(update_kernel<in_t, acc_t, false, true, 1>, 1);
-      else launch(update_kernel<in_t, acc_t, false, false, 1>, 1);
+      // float64 results or masks (tests, gradcheck) stay one pixel per thread: their 4-pixel
+      // instantiations would spill registers, and they are never a fast path
+      constexpr bool packable = std::is_same<acc_t, float>::value && !std::is_same<in_t, double>::value;
+      if (vec && packable) launch(std::integral_constant<int, packable ? kVec : 1>{});
+      else launch(std::integral_constant<int, 1>{});
     });
   });
 }

@@ -48,7 +48,7 @@ def keep_freed_host_memory() -> bool:
     """Serve large host allocations from the heap and never give freed heap memory back (glibc).
 
     Afterwards a freed activation buffer is reused by the next allocation without page faults;
-    the price is that the process keeps its peak heap until it exits (resident memory ~15 %
+    the price is that the process keeps its peak heap until it exits (peak resident memory 19 %
     higher at 640x480 on the CPU, measured). Process-wide and for the rest of the process; the
     ``ibmvs`` command calls it once at start. Returns whether it took effect: not on other C
     libraries (macOS, musl), nor with ``IBMVS_MALLOC_TUNING=0``.

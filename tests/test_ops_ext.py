@@ -6,6 +6,7 @@ when it cannot be built. CUDA tests skip without a GPU or without CUDA kernels i
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
@@ -499,10 +500,29 @@ def test_cuda_update_and_entropy_match_reference(ext, fusion, mask_dtype, vector
     h_ext, hs_ext = ext.hypothesis_update(inv.cuda(), masks.cuda(), None if lg is None else lg.cuda(), step.cuda(), fusion)
     assert_close_scaled(h_ext, h_ref, 1e-6, "H_next CUDA")
     assert_close_scaled(hs_ext, hs_ref, 1e-6, "H_s CUDA")
-    fused, none = ext.hypothesis_update_fused(inv.cuda(), masks.cuda(), None if lg is None else lg.cuda(), step.cuda(),
-                                              fusion, vectorize=vectorize)
+    args = (inv.cuda(), masks.cuda(), None if lg is None else lg.cuda(), step.cuda(), fusion)
+    fused, none = ext.hypothesis_update_fused(*args, vectorize=vectorize)
     assert none is None and torch.equal(fused, h_ext)
+    assert update_kernel_widths(lambda: ext.hypothesis_update_fused(*args, vectorize=vectorize)) == {1}  # 1961 pixels
     _check_cuda_update_4_pixels(ext, fusion, mask_dtype, vectorize)
+
+
+def update_kernel_widths(fn) -> set[int]:
+    """Pixels per thread (the VEC template argument) of the update kernels that ``fn`` launches."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        fn()
+        torch.cuda.synchronize()
+    names = [e.name for e in prof.events() if "update_kernel" in e.name]
+    widths = set()
+    for name in names:  # demangled "update_kernel<float, float, false, true, 4>(...)" or mangled "...Li4EE..."
+        m = re.search(r"update_kernel<[^<>]*,\s*(\d+)>", name) or re.search(r"update_kernelI.*Li(\d+)EE", name)
+        if m:
+            widths.add(int(m.group(1)))
+    if not widths:
+        pytest.fail(f"no update kernel recognised among the profiled kernels: {names or [e.name for e in prof.events()][:8]}")
+    return widths
     m = masks.float().clamp(0.01, 0.99).to(mask_dtype)  # away from the float16 clamp bound
     e_ext = ext.entropy(m.cuda())
     assert e_ext.dtype == mask_dtype
@@ -522,6 +542,8 @@ def _check_cuda_update_4_pixels(ext, fusion, mask_dtype, vectorize):
         assert_close_scaled(h_ext, h_ref, 1e-6, f"H_next CUDA 32x48 vectorize={vectorize}")
         if write_s:
             assert_close_scaled(hs_ext, hs_ref, 1e-6, f"H_s CUDA 32x48 vectorize={vectorize}")
+        run = lambda: ext.hypothesis_update_fused(*gpu, fusion, write_per_source=write_s, vectorize=vectorize)  # noqa: E731
+        assert update_kernel_widths(run) == ({4} if vectorize else {1})
     shifted = torch.empty(masks.numel() + 2, dtype=mask_dtype, device="cuda")[2:].view(masks.shape)
     shifted.copy_(gpu[1])
     assert shifted.is_contiguous() and shifted.data_ptr() % (4 * shifted.element_size()) != 0
@@ -529,6 +551,9 @@ def _check_cuda_update_4_pixels(ext, fusion, mask_dtype, vectorize):
                                                 vectorize=vectorize)
     assert_close_scaled(h_ext, h_ref, 1e-6, "H_next CUDA, unaligned masks")
     assert_close_scaled(hs_ext, hs_ref, 1e-6, "H_s CUDA, unaligned masks")
+    run = lambda: ext.hypothesis_update_fused(gpu[0], shifted, gpu[2], gpu[3], fusion, write_per_source=True,  # noqa: E731
+                                              vectorize=vectorize)
+    assert update_kernel_widths(run) == {1}
 
 
 # ----------------------------------------------------------------------------------- model level

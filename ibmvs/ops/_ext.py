@@ -384,8 +384,11 @@ def _check_update(inv_depth, masks, weights_logit, step, fusion) -> None:
 def vectorized_update_enabled() -> bool:
     """Whether the CUDA update runs 4 pixels per thread with wide loads (``IBMVS_VEC_UPDATE=1``).
 
-    Off by default: that kernel variant compiles (CI) and has GPU tests, but they have not yet
-    run on a GPU; until they have, the one-pixel-per-thread kernel verified there is used.
+    Off by default: the variant compiles (CI) and has GPU tests, but they have not yet run on a
+    GPU. The default one pixel per thread is the same kernel template with a width of 1: per pixel
+    the arithmetic of the kernel that passed the GPU tests on the H200
+    (benchmarks/results/gpu_tests_nvidia_h200_2026-12-17.log), rewritten since and not yet run
+    either; the 4-pixel width adds the packing and the alignment checks.
     """
     return _env("IBMVS_VEC_UPDATE")
 

@@ -7,6 +7,10 @@
 #include "epipolar_conv.h"
 #include "update_entropy.h"
 
+#ifdef IBMVS_CUDA_EMULATION  // the test build of tests/cuda_emulation: what the kernels launched
+#include "cuda_emulation.h"
+#endif
+
 // setup.py defines IBMVS_SOURCE_DIGEST (x + digest of csrc/) so that ibmvs/ops/_ext.py can tell a
 // stale prebuilt module from a current one; JIT builds are keyed by their cache folder instead.
 #define IBMVS_STRINGIFY2(x) #x
@@ -48,4 +52,19 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
         py::arg("eps"));
   m.def("sigmoid_entropy", &ibmvs::sigmoid_entropy, "(sigmoid(logits), entropy(sigmoid(logits)))",
         py::arg("logits"), py::arg("eps"));
+#ifdef IBMVS_CUDA_EMULATION
+  m.def("emulated_launches", [] {
+    py::list out;
+    for (const auto& r : ibmvs_emu::launches()) {
+      py::dict d;
+      d["grid"] = py::make_tuple(r.grid.x, r.grid.y, r.grid.z);
+      d["block"] = py::make_tuple(r.block.x, r.block.y, r.block.z);
+      d["shared_bytes"] = r.shared_bytes;
+      d["vector_loads"] = r.vector_loads;
+      out.append(d);
+    }
+    return out;
+  });
+  m.def("clear_emulated_launches", &ibmvs_emu::clear_launches);
+#endif
 }

@@ -11,6 +11,16 @@
 namespace ibmvs {
 namespace {
 
+//! Whether the CUDA kernels take x. A build with IBMVS_CUDA_EMULATION (tests/cuda_emulation: the
+//! CUDA sources compiled for the host) sends CPU tensors to them.
+bool on_cuda_kernels(const at::Tensor& x) {
+#ifdef IBMVS_CUDA_EMULATION
+  return x.is_cpu();
+#else
+  return x.is_cuda();
+#endif
+}
+
 at::ScalarType acc_dtype(at::ScalarType t) { return t == at::kDouble ? at::kDouble : at::kFloat; }
 
 bool is_supported_float(at::ScalarType t) {
@@ -97,7 +107,7 @@ at::Tensor epipolar_deform_conv_forward(const at::Tensor& src_feat, const at::Te
   const ConvDims d = check_conv_args(src_feat, inv_depth, K_ref_inv, K_src, R, t, weight, has_bias ? &*bias : nullptr);
   // CUDA reads channels-last features as they are (and writes a channels-last output); every
   // other layout is made contiguous (NCHW) first
-  const bool nhwc = src_feat.is_cuda() && !src_feat.is_contiguous() &&
+  const bool nhwc = on_cuda_kernels(src_feat) && !src_feat.is_contiguous() &&
                     src_feat.is_contiguous(at::MemoryFormat::ChannelsLast);
   at::Tensor out = at::empty({d.N, d.Cout, d.H, d.W},
                              src_feat.options().memory_format(nhwc ? at::MemoryFormat::ChannelsLast
@@ -114,7 +124,7 @@ at::Tensor epipolar_deform_conv_forward(const at::Tensor& src_feat, const at::Te
   const at::Tensor src = nhwc ? src_feat : src_feat.contiguous();
   const at::Tensor w = weight.contiguous();
   const at::Tensor b = has_bias ? bias->contiguous() : at::Tensor();
-  if (src.is_cuda()) {
+  if (on_cuda_kernels(src)) {
 #ifdef IBMVS_WITH_CUDA
     epipolar_conv_forward_cuda(src, hyp, cams, w, b, out, nhwc);
 #else
@@ -148,7 +158,7 @@ std::vector<at::Tensor> epipolar_deform_conv_backward(const at::Tensor& grad_out
     const at::Tensor cams = epipolar_cameras(K_ref_inv, K_src, R, t, acc);
     const at::Tensor src = src_feat.contiguous();
     const at::Tensor w = weight.contiguous();
-    if (src.is_cuda()) {
+    if (on_cuda_kernels(src)) {
 #ifdef IBMVS_WITH_CUDA
       epipolar_conv_backward_cuda(g, src, hyp, cams, w, grad_src, grad_weight);
 #else
@@ -213,7 +223,7 @@ std::vector<at::Tensor> hypothesis_update(const at::Tensor& inv_depth, const at:
   at::Tensor fused = at::empty({B, 1, H, W}, opts);
   at::Tensor per_source = write_per_source ? at::empty({B, S, H, W}, opts) : at::Tensor();
   if (B * H * W > 0) {
-    if (h.is_cuda()) {
+    if (on_cuda_kernels(h)) {
 #ifdef IBMVS_WITH_CUDA
       hypothesis_update_cuda(h, m, logits, st, fused, per_source, vectorize);
 #else
@@ -238,7 +248,7 @@ at::Tensor entropy_forward(const at::Tensor& masks, double eps) {
   const at::Tensor m = masks.contiguous();
   at::Tensor out = at::empty_like(m);
   if (m.numel() == 0) return out;
-  if (m.is_cuda()) {
+  if (on_cuda_kernels(m)) {
 #ifdef IBMVS_WITH_CUDA
     entropy_forward_cuda(m, eps, out);
 #else
@@ -258,7 +268,7 @@ at::Tensor entropy_backward(const at::Tensor& grad, const at::Tensor& masks, dou
   const at::Tensor g = grad.to(masks.scalar_type()).contiguous();
   at::Tensor out = at::empty_like(m);
   if (m.numel() == 0) return out;
-  if (m.is_cuda()) {
+  if (on_cuda_kernels(m)) {
 #ifdef IBMVS_WITH_CUDA
     entropy_backward_cuda(g, m, eps, out);
 #else
@@ -276,7 +286,7 @@ std::vector<at::Tensor> sigmoid_entropy(const at::Tensor& logits, double eps) {
   at::Tensor masks = at::empty_like(z);
   at::Tensor ent = at::empty_like(z);
   if (z.numel() == 0) return {masks, ent};
-  if (z.is_cuda()) {
+  if (on_cuda_kernels(z)) {
 #ifdef IBMVS_WITH_CUDA
     sigmoid_entropy_cuda(z, eps, masks, ent);
 #else

@@ -29,13 +29,20 @@ struct alignas(sizeof(T) * VEC) Pack {
   T v[VEC];
 };
 
+// tests/cuda_emulation runs these kernels on host threads and checks the alignment there
+#ifndef IBMVS_EMU_CHECK_ALIGNED
+#define IBMVS_EMU_CHECK_ALIGNED(p, bytes) ((void)0)
+#endif
+
 template <typename T, int VEC>
 __device__ __forceinline__ Pack<T, VEC> load_pack(const T* p) {
+  IBMVS_EMU_CHECK_ALIGNED(p, sizeof(Pack<T, VEC>));
   return *reinterpret_cast<const Pack<T, VEC>*>(p);
 }
 
 template <typename T, int VEC>
 __device__ __forceinline__ void store_pack(T* p, const Pack<T, VEC>& x) {
+  IBMVS_EMU_CHECK_ALIGNED(p, sizeof(Pack<T, VEC>));
   *reinterpret_cast<Pack<T, VEC>*>(p) = x;
 }
 

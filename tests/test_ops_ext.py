@@ -505,6 +505,10 @@ def test_cuda_update_and_entropy_match_reference(ext, fusion, mask_dtype, vector
     assert none is None and torch.equal(fused, h_ext)
     assert update_kernel_widths(lambda: ext.hypothesis_update_fused(*args, vectorize=vectorize)) == {1}  # 1961 pixels
     _check_cuda_update_4_pixels(ext, fusion, mask_dtype, vectorize)
+    m = masks.float().clamp(0.01, 0.99).to(mask_dtype)  # away from the float16 clamp bound
+    e_ext = ext.entropy(m.cuda())
+    assert e_ext.dtype == mask_dtype
+    assert_close_scaled(e_ext, ref.entropy(m.double()), {torch.float32: 1e-6}.get(mask_dtype, 1e-2), "entropy CUDA")
 
 
 def update_kernel_widths(fn) -> set[int]:
@@ -523,10 +527,6 @@ def update_kernel_widths(fn) -> set[int]:
     if not widths:
         pytest.fail(f"no update kernel recognised among the profiled kernels: {names or [e.name for e in prof.events()][:8]}")
     return widths
-    m = masks.float().clamp(0.01, 0.99).to(mask_dtype)  # away from the float16 clamp bound
-    e_ext = ext.entropy(m.cuda())
-    assert e_ext.dtype == mask_dtype
-    assert_close_scaled(e_ext, ref.entropy(m.double()), {torch.float32: 1e-6}.get(mask_dtype, 1e-2), "entropy CUDA")
 
 
 def _check_cuda_update_4_pixels(ext, fusion, mask_dtype, vectorize):

@@ -305,9 +305,10 @@ class _EpipolarDeformConv(torch.autograd.Function):
 def nhwc_kernel_enabled() -> bool:
     """Whether channels-last CUDA features go to the NHWC forward kernel (``IBMVS_NHWC_KERNEL=1``).
 
-    Off by default: that kernel compiles (CI) and has GPU tests, but they have not yet run on a
-    GPU; until they have, channels-last features are made contiguous and take the NCHW kernel
-    that has been verified there.
+    Off by default: that kernel compiles (CI) and passes its tests when the CUDA sources run on
+    CPU threads (tests/test_cuda_emulated.py), but its GPU tests have not yet run on a GPU and it
+    has not been timed there; until then channels-last features are made contiguous and take the
+    NCHW kernel that has been verified and timed on a GPU.
     """
     return _env("IBMVS_NHWC_KERNEL")
 
@@ -384,11 +385,12 @@ def _check_update(inv_depth, masks, weights_logit, step, fusion) -> None:
 def vectorized_update_enabled() -> bool:
     """Whether the CUDA update runs 4 pixels per thread with wide loads (``IBMVS_VEC_UPDATE=1``).
 
-    Off by default: the variant compiles (CI) and has GPU tests, but they have not yet run on a
-    GPU. The default one pixel per thread is the same kernel template with a width of 1: per pixel
-    the arithmetic of the kernel that passed the GPU tests on the H200
-    (benchmarks/results/gpu_tests_nvidia_h200_2026-12-17.log), rewritten since and not yet run
-    either; the 4-pixel width adds the packing and the alignment checks.
+    Off by default: the variant compiles (CI) and passes its tests when the CUDA sources run on
+    CPU threads (tests/test_cuda_emulated.py), but its GPU tests have not yet run on a GPU and
+    it has not been timed there. The default one pixel per thread is the same kernel template
+    with a width of 1: per pixel the arithmetic of the kernel that passed the GPU tests on the
+    H200 (benchmarks/results/gpu_tests_nvidia_h200_2026-12-17.log), rewritten since, emulated
+    but not yet run on a GPU either; the 4-pixel width adds the packing and the alignment checks.
     """
     return _env("IBMVS_VEC_UPDATE")
 

@@ -61,6 +61,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
       d["block"] = py::make_tuple(r.block.x, r.block.y, r.block.z);
       d["shared_bytes"] = r.shared_bytes;
       d["vector_loads"] = r.vector_loads;
+      d["packed_bytes"] = r.packed_bytes;
       out.append(d);
     }
     return out;

@@ -79,7 +79,9 @@ def test_update_kernel_matches_reference(emu, fusion, mask_dtype, vectorize, sha
         else:
             assert hs is None
         w = width if mask_offset == 64 else 1
-        assert last_launch(emu)["grid"] == (math.ceil(math.ceil(H * W / w) / THREADS), B, 1), f"{w} pixels per thread"
+        launch = last_launch(emu)
+        assert launch["grid"] == (math.ceil(math.ceil(H * W / w) / THREADS), B, 1), f"{w} pixels per thread"
+        assert launch["packed_bytes"] == 4 * w  # float32 results: w at once
 
 
 def test_update_kernel_float64_stays_one_pixel_per_thread(emu):
@@ -91,6 +93,7 @@ def test_update_kernel_float64_stays_one_pixel_per_thread(emu):
     assert_close_scaled(h, h_ref, 1e-13, "H_next float64")
     assert_close_scaled(hs, hs_ref, 1e-13, "H_s float64")
     assert last_launch(emu)["grid"] == (1, 2, 1)
+    assert last_launch(emu)["packed_bytes"] == 8  # one float64 at a time
 
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-6), (torch.float64, 1e-12), (torch.float16, 1e-2),
@@ -206,3 +209,23 @@ def test_emulation_rejects_faulty_kernels(selftest, fault, message):
             "dynamic_read": lambda: selftest.dynamic_read(60000, False), "vector_load": lambda: selftest.vector_load(1)}
     with pytest.raises(RuntimeError, match=message):
         call[fault]()
+
+
+# ----------------------------------------------------------------------------------- the model on them
+def test_model_gpu_path_on_emulated_kernels_matches_torch(emu, monkeypatch):
+    """The network as reconstruct runs it on a GPU (channels-last layers and features, one source per
+    chunk, the opt-in NHWC forward kernel and 4-pixel update) on the emulated CUDA kernels, against
+    the pure-PyTorch backend: the integration the GPU test ``test_model_backend_ext_matches_torch
+    [cuda-True-True]`` checks on the device."""
+    from tests.test_ops_ext import _compare_model_backends
+
+    monkeypatch.setattr(_ext, "_module", emu)
+    monkeypatch.setattr(_ext, "_error", None)
+    monkeypatch.setattr(_ext, "_tried", True)
+    monkeypatch.setattr(_ext, "sampling_layout", lambda x: x)  # what it returns on CUDA with the NHWC kernel
+    monkeypatch.setenv("IBMVS_VEC_UPDATE", "1")
+    emu.clear_emulated_launches()
+    _compare_model_backends("cpu", fast=True)
+    launches = emu.emulated_launches()
+    assert any(launch["vector_loads"] > 0 for launch in launches), "the NHWC kernel with 16-byte loads never ran"
+    assert max(launch["packed_bytes"] for launch in launches) == 16, "the 4-pixel update never ran"

@@ -16,7 +16,8 @@
 //   device's opt-in limit (an H100's 227 KiB), as the runtime demands;
 // - a warp operation with the full mask whose lanes are not all at the same operation (a lane
 //   exited or took another branch) is an error, not a silent read of a stale value;
-// - 16-byte __ldg loads and IBMVS_EMU_CHECK_ALIGNED accesses must be aligned;
+// - 16-byte __ldg loads and IBMVS_EMU_CHECK_ALIGNED accesses must be aligned (both are counted
+//   in the launch record: the tests tell a kernel's vector width by them);
 // - a launch that does not finish in 120 s (a barrier deadlock) aborts the process.
 // Not modelled: timing, memory coalescing, races between plain stores (a data race here is one on
 // the device too, but it is not detected), the L1/texture path of __ldg.
@@ -88,6 +89,7 @@ struct LaunchRecord {
   dim3 grid, block;
   size_t shared_bytes;
   int64_t vector_loads;  // 16-byte __ldg loads over all threads
+  size_t packed_bytes;   // widest IBMVS_EMU_CHECK_ALIGNED access (0: none)
 };
 
 struct Registry {
@@ -134,6 +136,7 @@ struct Block {
   std::mutex lock;
   std::map<int, std::vector<unsigned char>> statics;  // __shared__ arrays by declaration
   std::atomic<int64_t> vector_loads{0};
+  std::atomic<size_t> packed_bytes{0};
   std::mutex error_lock;
   std::string error;
 
@@ -149,6 +152,7 @@ struct ThreadState {
   int lane = 0;
   int64_t warp_ops = 0;
   int64_t vector_loads = 0;
+  size_t packed_bytes = 0;
 };
 
 inline thread_local ThreadState t_state;
@@ -173,6 +177,14 @@ T* block_shared(int declaration, size_t count) {
   if (it == b.statics.end()) it = b.statics.emplace(declaration, std::vector<unsigned char>(count * sizeof(T) + 16, 0xff)).first;
   const auto p = reinterpret_cast<uintptr_t>(it->second.data());
   return reinterpret_cast<T*>(it->second.data() + ((16 - p % 16) % 16));
+}
+
+inline void check_aligned(const void* p, size_t bytes, const char* what);
+
+//! A load or store of `bytes` at once (IBMVS_EMU_CHECK_ALIGNED): must be aligned to its size.
+inline void packed_access(const void* p, size_t bytes) {
+  t_state.packed_bytes = std::max(t_state.packed_bytes, bytes);
+  check_aligned(p, bytes, "packed access");
 }
 
 inline void check_aligned(const void* p, size_t bytes, const char* what) {
@@ -210,6 +222,7 @@ template <typename Body>
 void run_grid(dim3 grid, dim3 block, size_t dynamic_bytes, const Body& body) {
   const int threads = int(block.x * block.y * block.z);
   int64_t vector_loads = 0;
+  size_t packed_bytes = 0;
   for (unsigned bz = 0; bz < grid.z; ++bz) {
     for (unsigned by = 0; by < grid.y; ++by) {
       for (unsigned bx = 0; bx < grid.x; ++bx) {
@@ -232,6 +245,8 @@ void run_grid(dim3 grid, dim3 block, size_t dynamic_bytes, const Body& body) {
               b.fail(std::string("exception in a kernel thread: ") + e.what());
             }
             b.vector_loads += t_state.vector_loads;
+            for (size_t seen = b.packed_bytes; seen < t_state.packed_bytes && !b.packed_bytes.compare_exchange_weak(seen, t_state.packed_bytes);) {
+            }
             t_state.warp->sync.arrive_and_drop();  // an exited thread no longer holds back barriers
             b.sync.arrive_and_drop();
             t_state = ThreadState{};
@@ -251,11 +266,12 @@ void run_grid(dim3 grid, dim3 block, size_t dynamic_bytes, const Body& body) {
         for (auto& th : pool) th.join();
         TORCH_CHECK(b.error.empty(), "emulated CUDA launch (block ", bx, ",", by, ",", bz, "): ", b.error);
         vector_loads += b.vector_loads;
+        packed_bytes = std::max<size_t>(packed_bytes, b.packed_bytes);
       }
     }
   }
   std::lock_guard<std::mutex> g(registry().lock);
-  registry().launches.push_back(LaunchRecord{grid, block, dynamic_bytes, vector_loads});
+  registry().launches.push_back(LaunchRecord{grid, block, dynamic_bytes, vector_loads, packed_bytes});
 }
 
 template <typename... P>
@@ -377,4 +393,4 @@ T atomicAdd(T* address, T value) {
   return std::atomic_ref<T>(*address).fetch_add(value);
 }
 
-#define IBMVS_EMU_CHECK_ALIGNED(p, bytes) ::ibmvs_emu::check_aligned((p), (bytes), "packed access")
+#define IBMVS_EMU_CHECK_ALIGNED(p, bytes) ::ibmvs_emu::packed_access((p), (bytes))

@@ -4,11 +4,13 @@ cuda_emulation.h executes the CUDA sources as written, one host thread per CUDA 
 in turn, __syncthreads and warp shuffles / votes as barriers), so that the kernels' indexing,
 memory layouts, vector widths, shared memory and warp code are tested on a machine without a
 GPU. It says nothing about speed; the GPU tests of tests/test_ops_ext.py run the same kernels on
-the device. Inputs sit inside NaN-filled buffers, so a read past a tensor's end shows as NaN.
+the device. Inputs sit inside NaN-filled buffers, so a read past a tensor's end shows as NaN, and
+the last test runs the others again on an AddressSanitizer build (any access outside a tensor).
 """
 from __future__ import annotations
 
 import math
+import os
 
 import pytest
 import torch
@@ -18,6 +20,8 @@ from ibmvs.ops import _torch_impl as ref
 from tests.test_ops_ext import assert_close_scaled, make_case, make_update
 
 THREADS = 256  # the kernels' block size
+# set by test_emulated_kernels_under_address_sanitizer for its subprocess (libasan preloaded)
+SANITIZED = os.environ.get("IBMVS_EMULATION_ASAN") == "1"
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +30,7 @@ def emu():
         pytest.skip("no C++ toolchain for the extension here (its own tests skip too)")
     from tests.cuda_emulation import build
 
-    return build.load()
+    return build.load(sanitize=SANITIZED)
 
 
 @pytest.fixture(scope="module")
@@ -229,3 +233,34 @@ def test_model_gpu_path_on_emulated_kernels_matches_torch(emu, monkeypatch):
     launches = emu.emulated_launches()
     assert any(launch["vector_loads"] > 0 for launch in launches), "the NHWC kernel with 16-byte loads never ran"
     assert max(launch["packed_bytes"] for launch in launches) == 16, "the 4-pixel update never ran"
+
+
+# ----------------------------------------------------------------------------------- out-of-bounds accesses
+def test_emulated_kernels_under_address_sanitizer():
+    """The tests above again, in a subprocess, on a build with AddressSanitizer: any read or write
+    of a kernel outside its tensors' memory (CPU tensors here, so heap blocks with red zones) stops
+    the run with ASan's report. Skips where the compiler has no libasan."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if SANITIZED:
+        pytest.skip("this is the sanitized run")
+    if not _ext.available():
+        pytest.skip("no C++ toolchain for the extension here (its own tests skip too)")
+    try:
+        lib = subprocess.run(["g++", "-print-file-name=libasan.so"], capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        lib = ""
+    if not lib or not Path(lib).is_file():
+        pytest.skip("g++ has no libasan.so here")
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, LD_PRELOAD=lib, ASAN_OPTIONS="detect_leaks=0", IBMVS_EMULATION_ASAN="1")
+    # -s: ASan writes its report to the process's stderr, which pytest's capture would swallow on abort
+    cmd = [sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider", str(Path(__file__)),
+           "-k", "not sanitizer and not emulation_"]
+    run = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=1800)
+    report = [ln for ln in (run.stderr + run.stdout).splitlines() if "AddressSanitizer" in ln or " passed" in ln
+              or "failed" in ln or "Error" in ln]
+    assert run.returncode == 0, "\n".join(report[:12]) or (run.stdout + run.stderr)[-3000:]
+    assert " passed" in run.stdout and "failed" not in run.stdout

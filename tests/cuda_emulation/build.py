@@ -20,6 +20,7 @@ CSRC = HERE.parents[1] / "csrc"
 CUDA_SOURCES = ("epipolar_conv_cuda.cu", "update_entropy_cuda.cu")
 CPP_SOURCES = ("ops.cpp", "ext.cpp", "epipolar_conv_cpu.cpp", "update_entropy_cpu.cpp")
 FLAGS = ["-O1", "-DIBMVS_WITH_CUDA", "-DIBMVS_CUDA_EMULATION", "-Wno-unknown-pragmas"]
+ASAN_FLAGS = ["-fsanitize=address", "-fno-omit-frame-pointer"]
 
 _CUDA_INCLUDE = re.compile(r"^#include <c10/cuda/\w+\.h>\n", re.M)
 # kernel<<<grid, block, shared, stream>>>(   with `kernel` a name or a template-id
@@ -56,9 +57,14 @@ def rewrite(text: str, name: str) -> str:
     return f'#include "cuda_emulation.h"\n#line 1 "{name}"\n' + text
 
 
-def load(verbose: bool = False):
-    """The emulated build of csrc/ (compiled once per source digest, ~1 min on 2 cores, then cached)."""
-    return _build("ibmvs_cuda_emulated", [CSRC / n for n in CUDA_SOURCES], [CSRC / n for n in CPP_SOURCES], verbose)
+def load(verbose: bool = False, sanitize: bool = False):
+    """The emulated build of csrc/ (compiled once per source digest, ~1 min on 2 cores, then cached).
+
+    ``sanitize``: built with AddressSanitizer (importable only in a process started with libasan
+    preloaded, see :func:`asan_environment`).
+    """
+    return _build("ibmvs_cuda_emulated" + ("_asan" if sanitize else ""), [CSRC / n for n in CUDA_SOURCES],
+                  [CSRC / n for n in CPP_SOURCES], verbose, ASAN_FLAGS if sanitize else [])
 
 
 def load_selftest(verbose: bool = False):
@@ -66,14 +72,15 @@ def load_selftest(verbose: bool = False):
     return _build("ibmvs_cuda_emulation_selftest", [HERE / "selftest_kernels.cu"], [], verbose)
 
 
-def _build(prefix: str, cuda_sources: list[Path], cpp_sources: list[Path], verbose: bool):
+def _build(prefix: str, cuda_sources: list[Path], cpp_sources: list[Path], verbose: bool, extra: list[str] | None = None):
+    extra = extra or []
     import torch
     from torch.utils import cpp_extension
 
     digest = hashlib.sha256()
     for path in cuda_sources + cpp_sources + sorted(CSRC.glob("*.h")) + [HERE / "cuda_emulation.h", Path(__file__)]:
         digest.update(path.name.encode() + path.read_bytes())
-    digest.update((torch.__version__ + " ".join(FLAGS)).encode())
+    digest.update((torch.__version__ + " ".join(FLAGS + extra)).encode())
     tag = digest.hexdigest()[:16]
     root = os.environ.get("IBMVS_EXT_CACHE") or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "ibmvs"
     build_dir = Path(root) / f"{prefix}-{tag}"
@@ -89,7 +96,8 @@ def _build(prefix: str, cuda_sources: list[Path], cpp_sources: list[Path], verbo
     return cpp_extension.load(
         name=f"{prefix}_{tag}",
         sources=sources + [str(p) for p in cpp_sources],
-        extra_cflags=FLAGS,
+        extra_cflags=FLAGS + extra,
+        extra_ldflags=[f for f in extra if f.startswith("-fsanitize")],
         extra_include_paths=[str(HERE), str(CSRC)],
         build_directory=str(build_dir),
         with_cuda=False,

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 
 import pytest
 import torch
@@ -24,10 +25,18 @@ THREADS = 256  # the kernels' block size
 SANITIZED = os.environ.get("IBMVS_EMULATION_ASAN") == "1"
 
 
+def skip_without_toolchain() -> None:
+    """The emulated module is a JIT build: it needs a C++ compiler and ninja (a build that fails
+    with them present is a test failure, not a skip)."""
+    from torch.utils import cpp_extension
+
+    if shutil.which(os.environ.get("CXX", "c++")) is None or not cpp_extension.is_ninja_available():
+        pytest.skip("no C++ compiler or ninja here for the JIT build of the emulated kernels")
+
+
 @pytest.fixture(scope="module")
 def emu():
-    if not _ext.available():
-        pytest.skip("no C++ toolchain for the extension here (its own tests skip too)")
+    skip_without_toolchain()
     from tests.cuda_emulation import build
 
     return build.load(sanitize=SANITIZED)
@@ -35,8 +44,7 @@ def emu():
 
 @pytest.fixture(scope="module")
 def selftest():
-    if not _ext.available():
-        pytest.skip("no C++ toolchain for the extension here (its own tests skip too)")
+    skip_without_toolchain()
     from tests.cuda_emulation import build
 
     return build.load_selftest()
@@ -246,8 +254,7 @@ def test_emulated_kernels_under_address_sanitizer():
 
     if SANITIZED:
         pytest.skip("this is the sanitized run")
-    if not _ext.available():
-        pytest.skip("no C++ toolchain for the extension here (its own tests skip too)")
+    skip_without_toolchain()
     try:
         lib = subprocess.run(["g++", "-print-file-name=libasan.so"], capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):

@@ -18,7 +18,7 @@ import torch
 
 from ibmvs.ops import _ext
 from ibmvs.ops import _torch_impl as ref
-from tests.test_ops_ext import assert_close_scaled, make_case, make_update
+from tests.test_ops_ext import assert_close_scaled, in_nan_buffer, make_case, make_update
 
 THREADS = 256  # the kernels' block size
 # set by test_emulated_kernels_under_address_sanitizer for its subprocess (libasan preloaded)
@@ -48,19 +48,6 @@ def selftest():
     from tests.cuda_emulation import build
 
     return build.load_selftest()
-
-
-def in_nan_buffer(x: torch.Tensor, offset: int = 64, channels_last: bool = False) -> torch.Tensor:
-    """A copy of ``x`` (contiguous or channels-last) ``offset`` elements into a NaN-filled buffer."""
-    buf = torch.full((x.numel() + offset + 64,), float("nan"), dtype=x.dtype)
-    if channels_last:
-        N, C, H, W = x.shape
-        strides = (H * W * C, 1, W * C, C)
-    else:
-        strides = torch.empty(x.shape).stride()
-    y = buf.as_strided(x.shape, strides, storage_offset=offset)
-    y.copy_(x)
-    return y
 
 
 def last_launch(emu) -> dict:
@@ -143,7 +130,8 @@ def conv_inputs(shape, dtype, seed):
 
 
 def conv_args(low, src):
-    return (src, in_nan_buffer(low["inv_depth"]), low["K_ref_inv"], low["K_src"], low["R"], low["t"], low["weight"])
+    """(src, inv_depth, K_ref_inv, K_src, R, t, weight) of the extension's conv entry points."""
+    return src, in_nan_buffer(low["inv_depth"]), low["K_ref_inv"], low["K_src"], low["R"], low["t"], low["weight"]
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float16, torch.bfloat16, torch.float64])
@@ -189,7 +177,7 @@ def test_conv_backward_kernels_match_reference(emu, dtype, Cout):
     out = ref.epipolar_deform_conv(**dict(exact, **leaves))
     cot = torch.randn(out.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64).to(dtype)
     g_src, g_w = torch.autograd.grad(out, list(leaves.values()), cot.double())
-    args = (in_nan_buffer(cot), in_nan_buffer(low["src_feat"])) + conv_args(low, None)[1:]
+    args = (in_nan_buffer(cot), *conv_args(low, in_nan_buffer(low["src_feat"])))
     for need_src, need_w in ((True, True), (True, False), (False, True)):
         gs, gw, gb = emu.epipolar_deform_conv_backward(*args, need_src, need_w, True)
         assert (gs is not None) == need_src and (gw is not None) == need_w

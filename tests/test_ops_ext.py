@@ -422,14 +422,25 @@ def test_cuda_deform_conv_matches_reference(ext, dtype, tol, shape):
         assert_close_scaled(g_ext[name], g_ref[name], tol * (4 if name != "src_feat" else 1), f"grad {name} {dtype}")
 
 
+def in_nan_buffer(x: torch.Tensor, offset: int = 64, channels_last: bool = False) -> torch.Tensor:
+    """A copy of ``x`` (contiguous or channels-last, on its device) ``offset`` elements into a
+    NaN-filled buffer: a kernel's read past the tensor shows as NaN; an odd ``offset`` misaligns it."""
+    buf = torch.full((x.numel() + offset + 64,), float("nan"), dtype=x.dtype, device=x.device)
+    if channels_last:
+        N, C, H, W = x.shape
+        strides = (H * W * C, 1, W * C, C)
+    else:
+        strides = torch.empty(x.shape, device="meta").stride()
+    y = buf.as_strided(x.shape, strides, storage_offset=offset)
+    y.copy_(x)
+    return y
+
+
 def _channels_last(x: torch.Tensor, misalign: bool = False) -> torch.Tensor:
     """``x`` in channels-last memory; ``misalign`` puts it one element past an aligned address."""
     if not misalign:
         return x.contiguous(memory_format=torch.channels_last)
-    N, C, H, W = x.shape
-    buf = torch.empty(x.numel() + 1, dtype=x.dtype, device=x.device)
-    y = buf.as_strided(x.shape, (H * W * C, 1, W * C, C), storage_offset=1)
-    y.copy_(x)
+    y = in_nan_buffer(x, offset=65, channels_last=True)
     assert y.is_contiguous(memory_format=torch.channels_last) and y.data_ptr() % 16 != 0
     return y
 

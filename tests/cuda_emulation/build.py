@@ -11,6 +11,7 @@ the build with a message instead of compiling something else.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import os
 import re
 from pathlib import Path
@@ -40,18 +41,18 @@ def rewrite(text: str, name: str) -> str:
         out, n = pattern.subn(repl, s)
         if n == 0:
             raise RewriteError(f"{name}: no {what} found to rewrite")
-        return out, n
+        return out
 
-    text, _ = sub(_CUDA_INCLUDE, "\n", text, "c10/cuda include")  # keeps the line numbers
-    text, launches = sub(_LAUNCH, r"::ibmvs_emu::launch(\2, \1)(", text, "kernel launch")
+    text = sub(_CUDA_INCLUDE, "\n", text, "c10/cuda include")  # keeps the line numbers
+    text = sub(_LAUNCH, r"::ibmvs_emu::launch(\2, \1)(", text, "kernel launch")
     if "<<<" in text or ">>>" in text:
         raise RewriteError(f"{name}: a kernel launch the rewrite does not understand is left")
     if "extern __shared__" in text:
-        text, _ = sub(_DYNAMIC_SHARED, r"unsigned char* \1 = ::ibmvs_emu::dynamic_shared();", text,
+        text = sub(_DYNAMIC_SHARED, r"unsigned char* \1 = ::ibmvs_emu::dynamic_shared();", text,
                       "dynamic shared array")
-    counter = iter(range(1_000_000))
-    text = _STATIC_SHARED.sub(lambda m: f"{m[1]}* {m[2]} = ::ibmvs_emu::block_shared<{m[1]}>({next(counter)}, {m[3]});",
-                              text)
+    declaration = itertools.count()
+    text = _STATIC_SHARED.sub(
+        lambda m: f"{m[1]}* {m[2]} = ::ibmvs_emu::block_shared<{m[1]}>({next(declaration)}, {m[3]});", text)
     if "__shared__" in text:
         raise RewriteError(f"{name}: a __shared__ declaration the rewrite does not understand is left")
     return f'#include "cuda_emulation.h"\n#line 1 "{name}"\n' + text

@@ -179,18 +179,16 @@ T* block_shared(int declaration, size_t count) {
   return reinterpret_cast<T*>(it->second.data() + ((16 - p % 16) % 16));
 }
 
-inline void check_aligned(const void* p, size_t bytes, const char* what);
+inline void check_aligned(const void* p, size_t bytes, const char* what) {
+  if (reinterpret_cast<uintptr_t>(p) % bytes != 0) {
+    fail(std::string(what) + ": address not aligned to " + std::to_string(bytes) + " bytes");
+  }
+}
 
 //! A load or store of `bytes` at once (IBMVS_EMU_CHECK_ALIGNED): must be aligned to its size.
 inline void packed_access(const void* p, size_t bytes) {
   t_state.packed_bytes = std::max(t_state.packed_bytes, bytes);
   check_aligned(p, bytes, "packed access");
-}
-
-inline void check_aligned(const void* p, size_t bytes, const char* what) {
-  if (reinterpret_cast<uintptr_t>(p) % bytes != 0) {
-    fail(std::string(what) + ": address not aligned to " + std::to_string(bytes) + " bytes");
-  }
 }
 
 //! Stores `value` in this lane's slot, waits for the warp, returns the lane's view of the slots

@@ -6,7 +6,9 @@
 #             skips stage 1; carry/init.pt, if present, initialises the first stage run;
 #             carry/resume_s3.pt resumes stage 3 only; S{1,2,3}_BATCH batch sizes (4, 4, 2);
 #             S{1,2,3}_REUSE samples per rendered scene (default REUSE, default 1); S1_HYP the stage-1
-#             hypotheses (constant, the paper's, by default; near_gt or mixed: see TrainConfig), S1_LR its lr)
+#             hypotheses (constant, the paper's, by default; near_gt or mixed: see TrainConfig), S1_LR its lr;
+#             WARMUP steps of linear lr warm-up at the start of each stage, default 50: every stage
+#             starts a fresh Adam on weights that already learned something)
 #   checks    in the background while training: JIT build of the CUDA ops, the GPU tests
 #             (pytest -m gpu), the one-rank NCCL torchrun check (benchmarks/nccl_check.sh; NCCL_CHECK=0 skips)
 #   accuracy  benchmarks/accuracy.py with the weights just trained
@@ -51,7 +53,7 @@ fi
 if has train; then
   RUN=/tmp/run
   COMMON="--data synthetic --device cuda --size ${TRAIN_SIZE:-320x256} --steps 100000 --lr-schedule constant \
-          --grad-clip 1.0 --val-scenes 0 --ckpt-every 100 --no-progress --log-every 20"
+          --grad-clip 1.0 --val-scenes 0 --ckpt-every 100 --no-progress --log-every 20 --warmup ${WARMUP:-50}"
   S1=${S1_MIN:-2.5}; S2=${S2_MIN:-2.2}; S3=${S3_MIN:-1.6}
   R1="--scene-reuse ${S1_REUSE:-${REUSE:-1}}"; R2="--scene-reuse ${S2_REUSE:-${REUSE:-1}}"; R3="--scene-reuse ${S3_REUSE:-${REUSE:-1}}"
   H1="--hypotheses ${S1_HYP:-constant}"; B1="--batch ${S1_BATCH:-4}"; B2="--batch ${S2_BATCH:-4}"; B3="--batch ${S3_BATCH:-2}"

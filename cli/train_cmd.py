@@ -35,7 +35,7 @@ _FIELDS = {
     "device": "device", "val_every": "validate_every", "ckpt_every": "checkpoint_every", "val_scenes": "val_scenes",
     "lr": "lr", "sources": "num_sources", "iterations": "iterations", "seed": "seed", "grad_clip": "grad_clip",
     "amp": "amp", "log_every": "log_every", "workers": "num_workers", "lr_schedule": "lr_schedule",
-    "scene_reuse": "scene_reuse", "hypotheses": "stage1_hypothesis",
+    "warmup": "warmup_steps", "scene_reuse": "scene_reuse", "hypotheses": "stage1_hypothesis",
 }
 
 
@@ -92,6 +92,8 @@ def resolve_config(ctx: click.Context, params: dict) -> TrainConfig:
 @click.option("--val-scenes", type=click.IntRange(min=0), default=None, help="Held-out synthetic scenes per kind.")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="Learning rate (paper: 1e-4, 1e-4, 1e-5).")
 @click.option("--lr-schedule", type=click.Choice(["constant", "cosine"]), default=None, help="Learning-rate schedule.")
+@click.option("--warmup", type=click.IntRange(min=0), default=None,
+              help="Linear learning-rate warm-up over the first K steps (default 0: none, the paper's).")
 @click.option("--sources", type=click.IntRange(min=1), default=None, help="Source views S (paper: 1, 1, 4).")
 @click.option("--iterations", type=click.IntRange(min=1), default=None, help="Iterations T of stages 2 and 3 (paper: 8).")
 @click.option("--kinds", default=None, help="Synthetic scene kinds, e.g. object,room.")

@@ -321,6 +321,30 @@ def test_config_defaults_follow_the_paper():
         TrainConfig.for_stage(4)
 
 
+def test_learning_rate_warmup_then_schedule():
+    from ibmvs.train.loop import learning_rate
+
+    const = TrainConfig.for_stage(2, lr=1e-3, warmup_steps=4)
+    assert [learning_rate(const, s) for s in range(6)] == pytest.approx([2.5e-4, 5e-4, 7.5e-4, 1e-3, 1e-3, 1e-3])
+    assert learning_rate(TrainConfig.for_stage(2, lr=1e-3), 0) == 1e-3  # default: no warm-up (the paper)
+    cos = TrainConfig.for_stage(2, lr=1e-3, lr_schedule="cosine", max_steps=100, warmup_steps=10)
+    plain = TrainConfig.for_stage(2, lr=1e-3, lr_schedule="cosine", max_steps=100)
+    for s in (0, 4, 9, 10, 50, 99):
+        factor = min(1.0, (s + 1) / 10)
+        cosine = 1e-3 * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * s / 100)))
+        assert learning_rate(cos, s) == pytest.approx(factor * cosine) == pytest.approx(factor * learning_rate(plain, s))
+    with pytest.raises(InputError, match="warmup_steps"):
+        TrainConfig.for_stage(2, warmup_steps=-1)
+
+
+def test_trainer_applies_the_warmup_learning_rate(tmp_path):
+    data = ListDataset([tiny_sample(1, seed=k) for k in range(2)])
+    cfg = _trainer_cfg(stage=1, max_steps=3, warmup_steps=3)
+    Trainer(cfg, tmp_path / "w", progress=False, log=lambda m: None, dataset=data).run()
+    lrs = [json.loads(x)["lr"] for x in (tmp_path / "w" / "metrics.jsonl").read_text().splitlines() if '"train"' in x]
+    assert lrs == pytest.approx([1e-3 / 3, 2e-3 / 3, 1e-3])
+
+
 # ------------------------------------------------------------------------------------ trainer
 def test_batch_stream_epochs_cover_the_dataset():
     data = ListDataset([{"x": torch.tensor(float(i))} for i in range(5)])

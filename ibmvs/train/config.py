@@ -31,7 +31,7 @@ STAGE1_HYPOTHESES = ("constant", "pixel", "near_gt", "mixed")
 STREAM_FIELDS = (
     "stage", "data", "kinds", "kind_weights", "width", "height", "batch_size", "num_sources", "src_pool",
     "iterations", "level_weights", "stage1_hypothesis", "fusion", "prob_eps", "lr", "lr_schedule",
-    "adam_betas", "grad_clip", "seed", "scene_reuse", "scene_pool",
+    "warmup_steps", "adam_betas", "grad_clip", "seed", "scene_reuse", "scene_pool",
 )
 
 
@@ -93,6 +93,13 @@ class TrainConfig:
 
     lr_schedule: str = "constant"
     """``"constant"`` (the paper states no schedule) or ``"cosine"`` (to 1 % of ``lr`` at ``max_steps``)."""
+
+    warmup_steps: int = 0
+    """Linear learning-rate warm-up over the first ``warmup_steps`` steps of the stage (from
+    ``lr / warmup_steps`` at step 0 to the schedule's value at step ``warmup_steps - 1``); 0 = none,
+    the paper's. Adam starts without moment estimates, so its first steps move every weight by
+    about ``lr`` whatever its gradient: a warm-up keeps a fine-tuning run (``init``, a fresh
+    optimiser) from first undoing what the checkpoint had learned."""
 
     adam_betas: tuple[float, float] = (0.9, 0.999)
     """Adam's ``(beta1, beta2)`` (PyTorch defaults)."""
@@ -203,7 +210,7 @@ class TrainConfig:
             bad("src_pool", f"must be >= num_sources ({self.num_sources}), got {self.src_pool}")
         if self.val_iterations is not None and self.val_iterations < 1:
             bad("val_iterations", f"must be >= 1, got {self.val_iterations}")
-        for name in ("validate_every", "val_scenes", "num_workers", "seed"):
+        for name in ("validate_every", "val_scenes", "num_workers", "seed", "warmup_steps"):
             if int(getattr(self, name)) < 0:
                 bad(name, f"must be >= 0, got {getattr(self, name)}")
         if len(self.level_weights) != 3 or any(not (math.isfinite(w) and w >= 0) for w in self.level_weights):

@@ -73,11 +73,13 @@ def build_optimizer(params, cfg: TrainConfig) -> torch.optim.Optimizer:
 
 
 def learning_rate(cfg: TrainConfig, step: int) -> float:
-    """Learning rate of step ``step`` (constant, or cosine from ``lr`` to ``lr / 100``)."""
+    """Learning rate of step ``step`` (0-based): constant, or cosine from ``lr`` to ``lr / 100``,
+    times the linear warm-up factor ``min(1, (step + 1) / warmup_steps)``."""
+    warmup = min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps > 0 else 1.0
     if cfg.lr_schedule == "constant":
-        return cfg.lr
+        return cfg.lr * warmup
     frac = min(step / max(cfg.max_steps, 1), 1.0)
-    return cfg.lr * (0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * frac)))
+    return cfg.lr * warmup * (0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * frac)))
 
 
 def build_dataset(cfg: TrainConfig, device: torch.device):

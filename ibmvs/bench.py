@@ -52,7 +52,7 @@ from ibmvs.device import resolve_device
 from ibmvs.errors import InputError
 from ibmvs.eval.depth import DEFAULT_THRESHOLDS, depth_metrics, threshold_label
 from ibmvs.geometry import camera_center, relative_pose, transform
-from ibmvs.model import (DEFAULT_WEIGHTS, IBMVS, ViewCameras, auto_source_chunk, estimate_depth, load_model,
+from ibmvs.model import (DEFAULT_WEIGHTS, IBMVS, ViewCameras, auto_image_chunk, auto_source_chunk, estimate_depth, load_model,
                          use_channels_last)
 
 #: ``record_function`` ranges of the model, in the order they are reported.
@@ -332,21 +332,24 @@ def _autocast(device: torch.device, dtype: str):
 
 
 def resolve_levers(cfg: BenchConfig, device: torch.device) -> dict:
-    """The memory format and source chunk the run uses (``None`` settings resolved as ``reconstruct`` does)."""
+    """The memory format, source chunk and FPN image chunk the run uses (``None`` settings resolved
+    as ``reconstruct`` does; ``reconstruct`` encodes each image on its own, for its feature cache)."""
     W, H = cfg.resolution
     channels_last = use_channels_last(device) if cfg.channels_last is None else cfg.channels_last
     chunk = auto_source_chunk(H, W, cfg.sources) if cfg.source_chunk is None else cfg.source_chunk
-    return {"cudnn_benchmark": cfg.cudnn_benchmark, "channels_last": bool(channels_last), "source_chunk": int(chunk)}
+    return {"cudnn_benchmark": cfg.cudnn_benchmark, "channels_last": bool(channels_last), "source_chunk": int(chunk),
+            "image_chunk": auto_image_chunk(H, W, cfg.sources + 1)}
 
 
 @contextlib.contextmanager
 def _settings(cfg: BenchConfig, model: IBMVS, device: torch.device):
-    """Backend, cudnn.benchmark, memory format and source chunk for the run; restored afterwards."""
+    """Backend, cudnn.benchmark, memory format and source/image chunks for the run; restored afterwards."""
     levers = resolve_levers(cfg, device)
-    old_backend, old_bench, old_chunk = ops.get_backend(), torch.backends.cudnn.benchmark, model.source_chunk
+    old_backend, old_bench = ops.get_backend(), torch.backends.cudnn.benchmark
+    old_chunks = model.source_chunk, model.image_chunk
     ops.set_backend(cfg.backend)
     torch.backends.cudnn.benchmark = cfg.cudnn_benchmark
-    model.source_chunk = levers["source_chunk"]
+    model.source_chunk, model.image_chunk = levers["source_chunk"], levers["image_chunk"]
     if levers["channels_last"]:
         model.to(memory_format=torch.channels_last)
     try:
@@ -354,7 +357,7 @@ def _settings(cfg: BenchConfig, model: IBMVS, device: torch.device):
     finally:
         ops.set_backend(old_backend)
         torch.backends.cudnn.benchmark = old_bench
-        model.source_chunk = old_chunk
+        model.source_chunk, model.image_chunk = old_chunks
         if levers["channels_last"]:
             model.to(memory_format=torch.contiguous_format)
 

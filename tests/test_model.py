@@ -163,6 +163,59 @@ def test_auto_source_chunk():
     assert auto_source_chunk(8192, 8192, 4) == 1  # never fewer than one
 
 
+@pytest.mark.parametrize("chunk,channels_last", [(1, False), (2, False), (2, True)])
+def test_image_chunks_give_the_same_features(one_cpu_thread, chunk, channels_last):
+    """IBMVS.image_chunk only splits the FPN batch (instance norm is per image): float64 features
+    equal the one-batch ones, in the input's memory format; with gradients there is one batch."""
+    torch.manual_seed(4)
+    model = IBMVS().double().eval()
+    fmt = torch.channels_last if channels_last else torch.contiguous_format
+    if channels_last:
+        model.to(memory_format=fmt)
+    images = torch.rand(5, 3, 32, 48, dtype=torch.float64).contiguous(memory_format=fmt)
+    with torch.no_grad():
+        whole = model.encode(images)
+        model.image_chunk = chunk
+        parts = model.encode(images)
+    for a, b in zip(whole.levels, parts.levels):
+        assert b.shape == a.shape and b.is_contiguous(memory_format=fmt)
+        torch.testing.assert_close(b, a, rtol=0, atol=1e-12)
+    calls = []
+    hook = model.fpn.register_forward_hook(lambda m, inp, out: calls.append(inp[0].shape[0]))
+    try:
+        model.encode(images)  # gradients on: one batch
+        with torch.no_grad():
+            model.encode(images)
+    finally:
+        hook.remove()
+    assert calls == [5] + [min(chunk, 5 - i) for i in range(0, 5, chunk)]
+
+
+def test_image_chunk_lowers_the_encoding_peak(one_cpu_thread):
+    """Encoding one image at a time needs the FPN's intermediate maps of one image only; the
+    features of all images are the floor. Measured with :func:`ibmvs.memtrace.trace_peak`."""
+    from ibmvs.memtrace import trace_peak
+
+    model = IBMVS().eval()
+    images = torch.rand(5, 3, 64, 96)
+    feature_bytes = 5 * 64 * 96 * 4 * (8 + 16 / 4 + 32 / 16)
+    peaks = {}
+    for chunk in (0, 1):
+        model.image_chunk = chunk
+        with torch.no_grad():
+            _, peaks[chunk] = trace_peak(model.encode, images)
+    assert peaks[0].peak_region == peaks[1].peak_region == "ibmvs.fpn"
+    assert feature_bytes <= peaks[1].peak_bytes < 0.5 * peaks[0].peak_bytes
+    assert peaks[0].end_bytes == peaks[1].end_bytes == feature_bytes  # what stays is the features
+
+
+def test_auto_image_chunk():
+    from ibmvs.model import auto_image_chunk
+
+    assert auto_image_chunk(1312, 1984, 5) == 1
+    assert auto_image_chunk(480, 640, 5) == 5
+
+
 # ------------------------------------------------------------------- update rule and its sign
 def oracle_decide(gt_inv_depth):
     """A perfect D-Net (B = 1 where the true depth is in front of the hypothesis) and W = 1."""

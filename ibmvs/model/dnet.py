@@ -77,23 +77,27 @@ class DNet(nn.Module):
             ``(B [N, 1, h, w] in [0, 1], Fo [N, 4F, h, w])``
         """
         c1, c3, c6 = ref_terms
-        d1 = self.act(self.dconv1(src_pyramid[0], inv_depth[0], cams[0]))
-        conv2 = self.conv2(torch.cat([c1, d1], 1))
+        # Each intermediate is passed on as a temporary or dropped (del) once its last consumer
+        # has it: without autograd that frees it at once, which lowers the peak of a
+        # full-resolution pass; the skip connections conv2 and conv5 live until the decoder.
+        conv2 = self.conv2(torch.cat([c1, self.act(self.dconv1(src_pyramid[0], inv_depth[0], cams[0]))], 1))
         sc1 = self.sc1(conv2)
-        d2 = self.act(self.dconv2(src_pyramid[1], inv_depth[1], cams[1]))
-        conv4 = self.conv4(torch.cat([c3, d2], 1))
+        conv4 = self.conv4(torch.cat([c3, self.act(self.dconv2(src_pyramid[1], inv_depth[1], cams[1]))], 1))
         if self.conv_pr is None:
             conv5 = self.conv5(torch.cat([sc1, conv4], 1))
         else:
             conv5 = self.conv5(self.conv_pr(torch.cat([prev_fo, sc1, conv4], 1)))
+        del sc1, conv4
         sc2 = self.sc2(conv5)
-        d3 = self.act(self.dconv3(src_pyramid[2], inv_depth[2], cams[2]))
-        conv7 = self.conv7(torch.cat([c6, d3], 1))
+        conv7 = self.conv7(torch.cat([c6, self.act(self.dconv3(src_pyramid[2], inv_depth[2], cams[2]))], 1))
         conv10 = self.conv10(self.conv9(self.conv8(torch.cat([sc2, conv7], 1))))
-        up1 = self.uconv1(conv10)
-        conv12 = self.conv12(self.conv11(torch.cat([conv5, up1], 1)))
-        up2 = self.uconv2(conv12)
-        fo = self.fo(torch.cat([conv2, up2], 1))
+        del sc2, conv7
+        conv12 = self.conv12(self.conv11(torch.cat([conv5, self.uconv1(conv10)], 1)))
+        del conv5, conv10
+        x = torch.cat([conv2, self.uconv2(conv12)], 1)
+        del conv2, conv12
+        fo = self.fo(x)
+        del x
         return torch.sigmoid(self.mask(fo)), fo
 
 

@@ -44,6 +44,10 @@ class FeaturePyramid(nn.Module):
         f0 = self.stage0(x)
         f1 = self.stage1(f0)
         f2 = self.stage2(f1)
-        p1 = F.interpolate(f2, scale_factor=2.0, mode="bilinear", align_corners=False) + self.lateral1(f1)
-        p0 = F.interpolate(p1, scale_factor=2.0, mode="bilinear", align_corners=False) + self.lateral0(f0)
+        # lateral + upsampled, added in place into the lateral term: one full-size buffer fewer at
+        # the peak (the FPN's full-resolution stage is the largest allocation of a view's encoding)
+        p1 = self.lateral1(f1).add_(F.interpolate(f2, scale_factor=2.0, mode="bilinear", align_corners=False))
+        del f1
+        p0 = self.lateral0(f0).add_(F.interpolate(p1, scale_factor=2.0, mode="bilinear", align_corners=False))
+        del f0
         return [self.out_quarter(f2), self.out_half(p1), self.out_full(p0)]

@@ -33,6 +33,12 @@ def auto_source_chunk(height: int, width: int, sources: int) -> int:
     return max(1, min(sources, SOURCE_CHUNK_PIXELS // max(height * width, 1)))
 
 
+def auto_image_chunk(height: int, width: int, images: int) -> int:
+    """Images per FPN batch (:attr:`IBMVS.image_chunk`) for ``images`` images of ``height x width``:
+    the same pixel budget as :func:`auto_source_chunk` (one image at a time from 2 Mpx on)."""
+    return auto_source_chunk(height, width, images)
+
+
 def use_channels_last(device: torch.device) -> bool:
     """Whether inference on ``device`` runs channels-last (NHWC): on CUDA, where cuDNN's
     convolutions were faster with it (benchmarks/README.md, H200: 553 vs 672 ms per 1984x1312
@@ -67,5 +73,5 @@ def estimate_depth(model: IBMVS, ref_image: torch.Tensor, src_images: torch.Tens
     return out
 
 
-__all__ = ["SOURCE_CHUNK_PIXELS", "auto_source_chunk", "estimate_depth", "pad_to_multiple", "use_channels_last",
+__all__ = ["SOURCE_CHUNK_PIXELS", "auto_image_chunk", "auto_source_chunk", "estimate_depth", "pad_to_multiple", "use_channels_last",
            "Features", "ViewCameras"]

@@ -68,6 +68,13 @@ class Context:
     cams: list[EpipolarCameras]  # per downscale exponent e = 0..4 (grid of size / 2^e), [B*S, ...]
 
 
+def _memory_format_of(x: torch.Tensor) -> torch.memory_format:
+    """``channels_last`` for an NHWC-strided 4-D tensor (that is not also NCHW-contiguous), else contiguous."""
+    if x.dim() == 4 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
+        return torch.channels_last
+    return torch.contiguous_format
+
+
 def repeat_per_source(x: torch.Tensor, n: int) -> torch.Tensor:
     """``[B, ...] -> [B*n, ...]``, each reference repeated for its ``n`` sources."""
     return x if n == 1 else x.repeat_interleave(n, 0)
@@ -119,11 +126,13 @@ class IBMVS(nn.Module):
     :meth:`prepare` runs, the D-Nets and W-Nets see at most this many sources at once (0 = all
     ``S``). The decisions are the same; fewer sources per batch lower a view's peak memory (the
     activations scale with it) at the cost of more, smaller kernel launches. See :func:`ibmvs.model.inference.auto_source_chunk`.
+    ``image_chunk`` does the same for the FPN in :meth:`encode` (images per batch, 0 = all).
     """
 
     def __init__(self, cfg: ModelConfig | None = None):
         super().__init__()
         self.source_chunk = 0
+        self.image_chunk = 0
         self.cfg = (cfg or ModelConfig()).validate()
         F = self.cfg.features
         slope = self.cfg.leaky_slope
@@ -135,12 +144,28 @@ class IBMVS(nn.Module):
 
     # ------------------------------------------------------------------ features and context
     def encode(self, images: torch.Tensor) -> Features:
-        """FPN features of ``images [N, 3, H, W]`` (RGB in [0, 1], H and W multiples of 16)."""
-        H, W = images.shape[-2:]
+        """FPN features of ``images [N, 3, H, W]`` (RGB in [0, 1], H and W multiples of 16).
+
+        Without gradients the images go through the FPN :attr:`image_chunk` at a time (the
+        features are per image, so the result is the same), into preallocated outputs.
+        """
+        N, H, W = images.shape[0], *images.shape[-2:]
         if images.dim() != 4 or images.shape[1] != 3 or H % self.cfg.stride or W % self.cfg.stride:
             raise ValueError(f"images must be [N, 3, H, W] with H, W multiples of {self.cfg.stride}, got {tuple(images.shape)}")
+        step = N if self.image_chunk <= 0 or torch.is_grad_enabled() else self.image_chunk
         with record_function("ibmvs.fpn"):
-            return Features(self.fpn(images))
+            if step >= N:
+                return Features(self.fpn(images))
+            levels = None
+            for i in range(0, N, step):
+                part = self.fpn(images[i:i + step])
+                if levels is None:
+                    levels = [torch.empty((N, *x.shape[1:]), dtype=x.dtype, device=x.device,
+                                          memory_format=_memory_format_of(x)) for x in part]
+                for out, x in zip(levels, part):
+                    out[i:i + step].copy_(x)
+                del part
+            return Features(levels)
 
     def prepare(self, ref: Features, src: Features, cams: ViewCameras) -> Context:
         """Reference-only convolutions, source pyramids and per-grid cameras (once per view).

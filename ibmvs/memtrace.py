@@ -1,0 +1,72 @@
+"""Peak memory of the tensors a call allocates, on any device, from the profiler's allocation records.
+
+On CUDA ``torch.cuda.max_memory_allocated`` answers "how much memory did this need at most"; the
+CPU has no such counter. :func:`trace_peak` runs the call under ``torch.profiler`` with
+``profile_memory=True``, which records every allocation and free of the c10 allocators (size
+and time), and replays them in time order. The result counts tensor storage only (what
+``max_memory_allocated`` counts, without the CUDA caching allocator's rounding to blocks); memory
+that a library takes from ``malloc`` directly (some oneDNN scratch buffers) is not in it.
+
+It also names the innermost ``record_function`` range open at the peak (e.g. ``ibmvs.dnet2``),
+which tells which part of a computation sets the peak.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import torch
+from torch.profiler import ProfilerActivity, profile
+
+
+@dataclass
+class MemoryTrace:
+    """What :func:`trace_peak` found (bytes of tensor storage on the traced device type)."""
+
+    peak_bytes: int
+    """The most bytes allocated at any time during the call, above what was allocated when it began."""
+
+    end_bytes: int
+    """Bytes allocated during the call and still allocated at its end (net; negative when the
+    call freed more than it allocated)."""
+
+    peak_region: str
+    """Innermost ``record_function`` range open at the peak ("" when none was open)."""
+
+    allocations: int
+    """Number of allocations during the call."""
+
+
+def trace_peak(fn: Callable[..., Any], *args, device_type: str = "cpu", **kwargs) -> tuple[Any, MemoryTrace]:
+    """``fn(*args, **kwargs)`` and the :class:`MemoryTrace` of its allocations on ``device_type``.
+
+    Slows the call down (every operator is recorded); meant for measurements, not production runs.
+    """
+    kind = {"cpu": "CPU", "cuda": "CUDA"}[device_type]
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device_type == "cuda" else [])
+    with profile(activities=activities, profile_memory=True) as prof:
+        result = fn(*args, **kwargs)
+    memory, ranges = [], []
+    for i, e in enumerate(prof.profiler.kineto_results.events()):
+        if e.name() == "[memory]":
+            if e.device_type().name == kind:
+                memory.append((e.start_ns(), i, e.nbytes()))
+        elif e.is_user_annotation():
+            ranges.append((e.start_ns(), e.start_ns() + e.duration_ns(), e.name()))
+    memory.sort()
+    live = peak = 0
+    peak_ns = None
+    for t, _, nbytes in memory:
+        live += nbytes
+        if live > peak:
+            peak, peak_ns = live, t
+    region = ""
+    if peak_ns is not None:
+        open_at_peak = [r for r in ranges if r[0] <= peak_ns <= r[1]]
+        if open_at_peak:
+            region = max(open_at_peak)[2]  # the latest-starting open range is the innermost
+    allocations = sum(1 for _, _, n in memory if n > 0)
+    return result, MemoryTrace(int(peak), int(live), region, allocations)
+
+
+__all__ = ["MemoryTrace", "trace_peak"]

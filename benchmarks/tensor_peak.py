@@ -8,7 +8,7 @@ peak of one iteration is the peak of all: nothing but ``H`` and the confidence m
 iteration), for each configuration of :attr:`IBMVS.source_chunk` / :attr:`IBMVS.image_chunk`:
 
     python benchmarks/tensor_peak.py --resolution 1984x1312 --json benchmarks/results/tensor_peak_cpu.json
-    python benchmarks/tensor_peak.py --device cuda --dtype bfloat16 --iters 9
+    python benchmarks/tensor_peak.py --device cuda --dtype bfloat16 --iters 9   (not yet run on a GPU)
 
 Counted: tensors allocated during the view, above what was allocated before it (the inputs and
 the weights; their sizes are reported beside). CPU numbers are oneDNN's, not cuDNN's (different
@@ -78,10 +78,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     W, H = parse_resolution(args.resolution)
     device = torch.device(args.device)
-    model, info, _ = load_bench_model(None, device)
-    if device.type == "cuda":
-        model.to(memory_format=torch.channels_last)  # as reconstruct and bench on CUDA
+    model, _, _ = load_bench_model(None, device)
     inputs = view_inputs(W, H, args.sources, device)
+    if device.type == "cuda":  # channels-last weights and reference image, as bench on CUDA
+        model.to(memory_format=torch.channels_last)
+        inputs = (inputs[0].contiguous(memory_format=torch.channels_last), *inputs[1:])
     input_bytes = sum(x.numel() * x.element_size() for x in inputs[:2])
     weight_bytes = sum(p.numel() * p.element_size() for p in model.parameters())
     rows = []

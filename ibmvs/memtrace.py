@@ -1,11 +1,11 @@
-"""Peak memory of the tensors a call allocates, on any device, from the profiler's allocation records.
+"""Peak memory of the tensors a call allocates on the CPU, from the profiler's allocation records.
 
 On CUDA ``torch.cuda.max_memory_allocated`` answers "how much memory did this need at most"; the
 CPU has no such counter. :func:`trace_peak` runs the call under ``torch.profiler`` with
-``profile_memory=True``, which records every allocation and free of the c10 allocators (size
+``profile_memory=True``, which records every allocation and free of the c10 CPU allocator (size
 and time), and replays them in time order. The result counts tensor storage only (what
-``max_memory_allocated`` counts, without the CUDA caching allocator's rounding to blocks); memory
-that a library takes from ``malloc`` directly (some oneDNN scratch buffers) is not in it.
+``max_memory_allocated`` counts on CUDA, without the caching allocator's rounding to blocks);
+memory that a library takes from ``malloc`` directly (some oneDNN scratch buffers) is not in it.
 
 It also names the innermost ``record_function`` range open at the peak (e.g. ``ibmvs.dnet2``),
 which tells which part of a computation sets the peak.
@@ -21,7 +21,7 @@ from torch.profiler import ProfilerActivity, profile
 
 @dataclass
 class MemoryTrace:
-    """What :func:`trace_peak` found (bytes of tensor storage on the traced device type)."""
+    """What :func:`trace_peak` found (bytes of CPU tensor storage)."""
 
     peak_bytes: int
     """The most bytes allocated at any time during the call, above what was allocated when it began."""
@@ -37,19 +37,17 @@ class MemoryTrace:
     """Number of allocations during the call."""
 
 
-def trace_peak(fn: Callable[..., Any], *args, device_type: str = "cpu", **kwargs) -> tuple[Any, MemoryTrace]:
-    """``fn(*args, **kwargs)`` and the :class:`MemoryTrace` of its allocations on ``device_type``.
+def trace_peak(fn: Callable[..., Any], *args, **kwargs) -> tuple[Any, MemoryTrace]:
+    """``fn(*args, **kwargs)`` and the :class:`MemoryTrace` of its CPU tensor allocations.
 
     Slows the call down (every operator is recorded); meant for measurements, not production runs.
     """
-    kind = {"cpu": "CPU", "cuda": "CUDA"}[device_type]
-    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device_type == "cuda" else [])
-    with profile(activities=activities, profile_memory=True) as prof:
+    with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
         result = fn(*args, **kwargs)
     memory, ranges = [], []
     for i, e in enumerate(prof.profiler.kineto_results.events()):
         if e.name() == "[memory]":
-            if e.device_type().name == kind:
+            if e.device_type().name == "CPU":
                 memory.append((e.start_ns(), i, e.nbytes()))
         elif e.is_user_annotation():
             ranges.append((e.start_ns(), e.start_ns() + e.duration_ns(), e.name()))

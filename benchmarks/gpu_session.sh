@@ -19,7 +19,8 @@
 #   quick     `ibmvs bench` at 1984x1312 bf16: source chunk by size / all sources x NHWC kernel off / on,
 #             then one profiled view with the 25 costliest kernels (QUICK_PROFILE_ENV: its settings;
 #             QUICK_PROFILE=0 skips it; QUICK_RUNS="auto 1,0 0" picks the runs "CHUNK NHWC [VEC]";
-#             VEC, the 4-pixels-per-thread update kernel, defaults to NHWC's value)
+#             VEC, the 4-pixels-per-thread update kernel, defaults to NHWC's value; then
+#             benchmarks/tensor_peak.py on CUDA in bfloat16 and float32)
 # Everything it produces goes under $OUT (logs.tar, weights_fp16.pt).
 set -uo pipefail
 TRAIN_MIN=${1:-6}; shift || true
@@ -132,6 +133,10 @@ if has quick; then
         "$LOG/bench_$tag.json" $tag 2>&1 | tee -a "$LOG/quick.txt"
     pack
   done
+  for dt in bfloat16 float32; do  # peak per chunking configuration (benchmarks/tensor_peak.py), this card
+    timeout 60 python3 benchmarks/tensor_peak.py --device cuda --dtype $dt --resolution 1984x1312 \
+        --json "$LOG/tensor_peak_${CARD}_$dt.json" 2>&1 | tee -a "$LOG/quick.txt"
+  done; pack
   [ "${QUICK_PROFILE:-1}" = 1 ] && env ${QUICK_PROFILE_ENV:-IBMVS_NHWC_KERNEL=1 IBMVS_VEC_UPDATE=1} timeout 90 python3 -m ibmvs_cli bench --resolution 1984x1312 --dtype bfloat16 \
       --warmup 1 --repeats 1 --kernels 25 > "$LOG/bench_profile.txt" 2>&1
   stamp "quick: done"; pack

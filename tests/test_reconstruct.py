@@ -330,6 +330,29 @@ def test_cuda_reconstruct_matches_cpu(tiny_scene, random_weights, tmp_path):
     assert np.median(rel) < 1e-3 and np.quantile(rel, 0.99) < 0.02, (np.median(rel), np.quantile(rel, 0.99))
 
 
+@pytest.mark.parametrize("chunk_pixels", [None, 160 * 128], ids=["all_sources", "one_source_per_batch"])
+def test_memory_estimate_bounds_the_traced_peak(chunk_pixels, monkeypatch):
+    """estimate_view_bytes is an upper bound of one view's traced tensor peak, and a tight one."""
+    import ibmvs.model.inference as inference
+    from ibmvs.memtrace import trace_peak
+    from ibmvs.reconstruct.depth_stage import DepthEstimator, estimate_view_bytes
+    from ibmvs.reconstruct.views import WorkView
+
+    if chunk_pixels is not None:
+        monkeypatch.setattr(inference, "SOURCE_CHUNK_PIXELS", chunk_pixels)
+    W, H, S = 160, 128, 4
+    K = np.array([[0.8 * W, 0, W / 2], [0, 0.8 * W, H / 2], [0, 0, 1.0]])
+    views = [WorkView(f"v{i}", Path("unused"), (W, H), (W, H), K, np.eye(3), np.array([0.1 * i, 0, 0]))
+             for i in range(S + 1)]
+    torch.manual_seed(0)
+    est = DepthEstimator(IBMVS().eval(), views, torch.device("cpu"), "float32", cache_size=S + 1)
+    est.images = {i: torch.rand(3, H, W) for i in range(S + 1)}  # in memory: no image files
+    _, trace = trace_peak(est.estimate, 0, list(range(1, S + 1)), (1.0, 10.0), 2)
+    assert trace.peak_region.startswith("ibmvs.")
+    need = estimate_view_bytes(W, H, S, "float32", S + 1)
+    assert trace.peak_bytes <= need <= 1.3 * trace.peak_bytes, (need, trace.peak_bytes)
+
+
 def test_memory_estimate_lowers_the_resolution_or_stops(tiny_scene, random_weights, tmp_path, monkeypatch):
     import ibmvs.reconstruct.pipeline as pipeline
     from ibmvs.reconstruct.depth_stage import estimate_view_bytes

@@ -12,12 +12,14 @@ from ibmvs.model import IBMVS, Features, ViewCameras, auto_source_chunk, pad_to_
 from ibmvs.reconstruct.views import WorkView
 
 #: Peak bytes per (padded) pixel and source view of one view's inference (for the sources that
-#: run at once), and per pixel for the reference-only part. Calibrated on an H200 (torch 2.11,
-#: 2026-12-17, benchmarks/README.md): at 1984x1312 with S = 4 in one batch the peak allocation was
-#: 13.72 GB in float32 and 7.02 GB in bfloat16, i.e. 5271 and 2697 B per pixel; less 400 for the
-#: reference and the FPN features of five images (280 and 140 B), per source about 1150 and 540 B.
-BYTES_PER_PIXEL_SOURCE = {"float32": 1150, "bfloat16": 540}
-BYTES_PER_PIXEL_REF = 400
+#: run at once), and per pixel for the reference-only part, besides the cached FPN features (56 B
+#: per pixel and image in float32). Measured with :func:`ibmvs.memtrace.trace_peak` on
+#: :meth:`DepthEstimator.estimate` (CPU, float32, 2026-12-18; the same per pixel from 160x128 to
+#: 640x480): 656 B per source, 382 for the reference; times 1.13, the ratio of the H200's
+#: ``max_memory_allocated`` to the tracer's figure for the same code (13.72 vs 12.16 GB at
+#: 1984x1312, 2026-12-17). bfloat16 is float32 times 0.51, the H200's ratio (7.02 / 13.72 GB).
+BYTES_PER_PIXEL_SOURCE = {"float32": 740, "bfloat16": 380}
+BYTES_PER_PIXEL_REF = {"float32": 430, "bfloat16": 220}
 
 
 def estimate_view_bytes(width: int, height: int, num_src: int, dtype: str, cached_images: int) -> int:
@@ -29,7 +31,7 @@ def estimate_view_bytes(width: int, height: int, num_src: int, dtype: str, cache
     px = width * height
     feature_bytes = px * (8 + 16 / 4 + 32 / 16) * (4 if dtype == "float32" else 2)
     at_once = auto_source_chunk(height, width, num_src)
-    return int(px * (at_once * BYTES_PER_PIXEL_SOURCE[dtype] + BYTES_PER_PIXEL_REF) + cached_images * feature_bytes)
+    return int(px * (at_once * BYTES_PER_PIXEL_SOURCE[dtype] + BYTES_PER_PIXEL_REF[dtype]) + cached_images * feature_bytes)
 
 
 def available_bytes(device: torch.device) -> int:

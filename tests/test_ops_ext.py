@@ -129,6 +129,19 @@ def test_cpu_deform_conv_odd_sizes_taps_and_noncontiguous(ext):
         assert_close_scaled(g_ext[name], g_ref[name], 1e-10, f"grad {name}")
 
 
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-10), (torch.float32, 2e-4), (torch.bfloat16, 3e-2)])
+def test_cpu_deform_conv_over_several_pixel_blocks(ext, dtype, tol):
+    # 23 x 29 = 667 output pixels per image: the CPU forward's blocks of 256 pixels, the last one
+    # partial, in both images; C = 8 takes the compile-time channel count; bfloat16 goes through
+    # the float32 buffer of each block
+    case = make_case(N=2, C=8, Hs=26, Ws=30, H=23, W=29, Cout=6, seed=5, dtype=dtype)
+    exact = {k: (None if v is None else v.double()) for k, v in case.items()}
+    expected = ref.epipolar_deform_conv(**exact)
+    out = ext.epipolar_deform_conv(**case)
+    assert out.dtype == dtype and out.shape == (2, 6, 23, 29)
+    assert_close_scaled(out, expected, tol, f"forward {dtype}")
+
+
 def test_sampling_layout_is_what_each_backend_reads_without_a_copy(ext, monkeypatch):
     x = torch.randn(2, 8, 5, 7).contiguous(memory_format=torch.channels_last)
     assert ops.sampling_layout(x, backend="torch") is x  # grid_sample takes either layout

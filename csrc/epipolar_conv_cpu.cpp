@@ -4,9 +4,10 @@
 // computes its geometry once, then for each tap the four bilinear corners, and gathers the C
 // channels from a channels-last copy of the features (one contiguous row per corner) into a column
 // buffer cols [P, K*C]; one BLAS call then writes the block's outputs, out[n, :, block] =
-// w [Cout, K*C] @ cols^T (weights repacked as [K][C][Cout]). Against a per-pixel multiply-add
-// over the taps this was 1.7x (C = 8) to 2.5x (C = 32) faster on a 2-core AVX2 VM: the BLAS
-// kernel is vectorised for the machine it runs on, while this file is compiled for the baseline ISA.
+// w [Cout, K*C] @ cols^T (weights repacked as [K][C][Cout]). The BLAS kernel is vectorised for the
+// machine it runs on, while this file is compiled for the baseline ISA: against the per-tap
+// multiply-add it replaced, 974 -> 562 ms at 640x480 with C = Cout = 8 and 232 -> 133 ms at
+// 160x120 with C = Cout = 32 (benchmarks/bench_ops.py --device cpu, 2-core AVX2 VM, 2026-12-18).
 // Backward: at::parallel_for over (image n, block of channels) items, as few channel blocks as
 // keep every thread busy; an item owns its grad_src planes and its slice of a [N, C, K, Cout]
 // partial grad_weight buffer (summed over n at the end), so there are no races and the result

@@ -33,9 +33,6 @@ class MemoryTrace:
     peak_region: str
     """Innermost ``record_function`` range open at the peak ("" when none was open)."""
 
-    allocations: int
-    """Number of allocations during the call."""
-
 
 def trace_peak(fn: Callable[..., Any], *args, **kwargs) -> tuple[Any, MemoryTrace]:
     """``fn(*args, **kwargs)`` and the :class:`MemoryTrace` of its CPU tensor allocations.
@@ -63,8 +60,7 @@ def trace_peak(fn: Callable[..., Any], *args, **kwargs) -> tuple[Any, MemoryTrac
         open_at_peak = [r for r in ranges if r[0] <= peak_ns <= r[1]]
         if open_at_peak:
             region = max(open_at_peak)[2]  # the latest-starting open range is the innermost
-    allocations = sum(1 for _, _, n in memory if n > 0)
-    return result, MemoryTrace(int(peak), int(live), region, allocations)
+    return result, MemoryTrace(int(peak), int(live), region)
 
 
 __all__ = ["MemoryTrace", "trace_peak"]

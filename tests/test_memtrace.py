@@ -28,7 +28,6 @@ def test_peak_of_a_known_allocation_sequence():
     assert 8 * MB <= trace.peak_bytes <= 8 * MB + small
     assert 4 * MB <= trace.end_bytes <= 4 * MB + small
     assert trace.peak_region in ("", "inner")  # the peak is reached when b and a (or b and c) are alive
-    assert trace.allocations >= 3
 
 
 def test_peak_region_names_the_innermost_open_range():

@@ -334,6 +334,7 @@ def test_cuda_reconstruct_matches_cpu(tiny_scene, random_weights, tmp_path):
 def test_memory_estimate_bounds_the_traced_peak(chunk_pixels, monkeypatch):
     """estimate_view_bytes is an upper bound of one view's traced tensor peak, and a tight one."""
     import ibmvs.model.inference as inference
+    from ibmvs.geometry import intrinsic_matrix
     from ibmvs.memtrace import trace_peak
     from ibmvs.reconstruct.depth_stage import DepthEstimator, estimate_view_bytes
     from ibmvs.reconstruct.views import WorkView
@@ -341,7 +342,7 @@ def test_memory_estimate_bounds_the_traced_peak(chunk_pixels, monkeypatch):
     if chunk_pixels is not None:
         monkeypatch.setattr(inference, "SOURCE_CHUNK_PIXELS", chunk_pixels)
     W, H, S = 160, 128, 4
-    K = np.array([[0.8 * W, 0, W / 2], [0, 0.8 * W, H / 2], [0, 0, 1.0]])
+    K = intrinsic_matrix(0.8 * W, 0.8 * W, W / 2, H / 2).numpy()
     views = [WorkView(f"v{i}", Path("unused"), (W, H), (W, H), K, np.eye(3), np.array([0.1 * i, 0, 0]))
              for i in range(S + 1)]
     torch.manual_seed(0)

@@ -8,12 +8,12 @@
 // machine it runs on, while this file is compiled for the baseline ISA: against the per-tap
 // multiply-add it replaced, 974 -> 562 ms at 640x480 with C = Cout = 8 and 232 -> 133 ms at
 // 160x120 with C = Cout = 32 (benchmarks/bench_ops.py --device cpu, 2-core AVX2 VM, 2026-12-18).
-// Backward: at::parallel_for over (image n, block of channels) items, as few channel blocks as
-// keep every thread busy; an item owns its grad_src planes and its slice of a [N, C, K, Cout]
-// partial grad_weight buffer (summed over n at the end), so there are no races and the result
-// does not depend on the thread count.
-// Common channel counts (4, 8, 16, 32; the input channels of the forward, the output channels of
-// the backward) are compile-time constants so that the innermost loops unroll and vectorise.
+// Backward: the same blocks and BLAS calls in reverse, over (image n, block of channels) items
+// (as few channel blocks as keep every thread busy): per pixel block, grad_weight's slice
+// += g [Cout, P] @ cols [P, K*cb] and the column gradients g^T @ w [P, K*cb] are scattered into the
+// item's channels of a channels-last grad_src. An item owns its outputs, so there are no races.
+// Common input-channel counts (4, 8, 16, 32) are compile-time constants so that the channel loops
+// of gather and scatter unroll and vectorise.
 #include <ATen/ATen.h>
 #include <ATen/Dispatch.h>
 #include <ATen/OpMathType.h>
@@ -32,28 +32,6 @@ namespace {
 //! Output pixels per block of the forward (its column buffer: kBlockPixels x K*C values).
 constexpr int64_t kBlockPixels = 256;
 
-//! Storage of Cout accumulators: a local array (kept in registers) for a compile-time count,
-//! else the heap.
-template <typename acc_t, int FIXED_COUT>
-struct Scratch {
-  acc_t local[FIXED_COUT > 0 ? FIXED_COUT : 1];
-  std::vector<acc_t> heap;
-  acc_t* get(int64_t n) {
-    if constexpr (FIXED_COUT > 0) {
-      return local;
-    } else {
-      heap.resize(n);
-      return heap.data();
-    }
-  }
-};
-
-template <typename acc_t, typename scalar_t>
-inline acc_t bilinear_read(const scalar_t* f, const Bilinear<acc_t>& s) {
-  return s.w[0] * acc_t(f[s.off[0]]) + s.w[1] * acc_t(f[s.off[1]]) + s.w[2] * acc_t(f[s.off[2]]) +
-         s.w[3] * acc_t(f[s.off[3]]);
-}
-
 //! v[c] = sum_q w_q p_q[c] for the four corner rows of an NHWC image (contiguous channels);
 //! FIXED_C > 0: C is that constant.
 template <typename acc_t, int FIXED_C>
@@ -66,6 +44,26 @@ inline void gather_channels(acc_t* __restrict__ v, const acc_t* __restrict__ p0,
     for (int c = 0; c < FIXED_C; ++c) v[c] = w0 * p0[c] + w1 * p1[c] + w2 * p2[c] + w3 * p3[c];
   } else {
     for (int64_t c = 0; c < C; ++c) v[c] = w0 * p0[c] + w1 * p1[c] + w2 * p2[c] + w3 * p3[c];
+  }
+}
+
+//! row_q[c] += w_q t[c] for the four corner rows (channel stride 1, pixel stride C) of an NHWC
+//! gradient; `cb` channels, or the compile-time FIXED_C when `fixed`.
+template <typename acc_t, int FIXED_C>
+inline void scatter_channels(acc_t* __restrict__ g, const acc_t* __restrict__ t, const Bilinear<acc_t>& s,
+                             int64_t C, int64_t cb, bool fixed) {
+  for (int q = 0; q < 4; ++q) {
+    const acc_t w = s.w[q];
+    if (w == acc_t(0)) continue;
+    acc_t* __restrict__ row = g + int64_t(s.off[q]) * C;
+    if constexpr (FIXED_C > 0) {
+      if (fixed) {
+#pragma GCC unroll 32
+        for (int c = 0; c < FIXED_C; ++c) row[c] += w * t[c];
+        continue;
+      }
+    }
+    for (int64_t c = 0; c < cb; ++c) row[c] += w * t[c];
   }
 }
 
@@ -131,59 +129,89 @@ void forward_impl(const acc_t* src, const acc_t* hyp, const acc_t* cams, const a
   });
 }
 
-template <typename scalar_t, typename acc_t, int FIXED_COUT>
-void backward_impl(const scalar_t* grad_out, const scalar_t* src, const acc_t* hyp, const acc_t* cams,
-                   const acc_t* wpack, acc_t* grad_src, acc_t* gw_part, int64_t N, int64_t C, int Hs, int Ws, int H,
-                   int W, int64_t Cout_rt, int K) {
-  const int64_t Cout = FIXED_COUT > 0 ? FIXED_COUT : Cout_rt;
+//! Backward on channels-last features `src` [N, Hs, Ws, C] and `grad_out` [N, Cout, H*W], all
+//! acc_t. Work items are (image n, block of channels [c0, c1)); an item walks the image's output
+//! pixels in blocks of kBlockPixels and, per block, (1) computes the bilinear corners of every tap,
+//! (2) for the weights, gathers the samples of its channels into cols [P, K*cb] and adds
+//! g [Cout, P] @ cols to its own slice of `gw_part`, (3) for the features, computes the column
+//! gradients gcols = g^T @ w [P, K*cb] and scatters them into its channels of `grad_src`
+//! [N, Hs, Ws, C]. Items own disjoint outputs: no races, no atomics. FIXED_C > 0: C is that
+//! constant (the channel loops of an item that holds all channels unroll).
+template <typename acc_t, int FIXED_C>
+void backward_impl(const at::Tensor& grad_out, const acc_t* src, const acc_t* hyp, const acc_t* cams,
+                   const at::Tensor& weight, acc_t* grad_src, acc_t* gw_part, int64_t N, int64_t C_rt, int Hs,
+                   int Ws, int H, int W, int K, int64_t blocks, int64_t per_block) {
+  const int64_t C = FIXED_C > 0 ? FIXED_C : C_rt;
+  const int64_t Cout = weight.size(0);
   const int64_t HW = int64_t(H) * W;
   const int64_t plane = int64_t(Hs) * Ws;
-  // channel blocks per image: enough items for every thread, as few as possible (each block
-  // recomputes the geometry and the bilinear corners)
-  const int64_t threads = std::max<int64_t>(1, at::get_num_threads());
-  const int64_t blocks = std::min<int64_t>(C, (threads + N - 1) / N);
-  const int64_t per_block = (C + blocks - 1) / blocks;
+  const int64_t pixel_blocks = (HW + kBlockPixels - 1) / kBlockPixels;
+  const at::Tensor w_kc = weight.permute({0, 2, 1}).contiguous();  // [Cout, K, C]
   at::parallel_for(0, N * blocks, 1, [&](int64_t begin, int64_t end) {
-    Scratch<acc_t, FIXED_COUT> scratch;
-    acc_t* g = scratch.get(Cout);
+    const at::DisableRecordFunctionGuard not_recorded;
+    std::vector<Bilinear<acc_t>> taps(kBlockPixels * K);
+    std::vector<uint8_t> valid(kBlockPixels * K);
     for (int64_t item = begin; item < end; ++item) {
       const int64_t n = item / blocks;
       const int64_t c0 = (item - n * blocks) * per_block;
-      const int64_t c1 = std::min<int64_t>(C, c0 + per_block);
-      if (c0 >= c1) continue;
-      const scalar_t* go = grad_out + n * Cout * HW;
+      const int64_t cb = std::min<int64_t>(C, c0 + per_block) - c0;
+      if (cb <= 0) continue;
+      const int64_t KB = int64_t(K) * cb;
+      const bool all = cb == C;  // FIXED_C applies to the channel loops
+      const at::Tensor w_blk = w_kc.narrow(2, c0, cb).reshape({Cout, KB});  // [Cout, K*cb]
+      const at::Tensor cols = at::empty({kBlockPixels, KB}, weight.options());
+      acc_t* const cp = cols.data_ptr<acc_t>();
+      // this item's [Cout, K*cb] slice of the partial weight gradient (see epipolar_conv_backward_cpu)
+      at::Tensor gw_blk;
+      if (gw_part != nullptr) gw_blk = at::from_blob(gw_part + (n * C + c0) * K * Cout, {Cout, KB}, weight.options());
+      const at::Tensor go_n = grad_out.select(0, n);  // [Cout, HW]
+      const acc_t* base = src + n * plane * C + c0;
+      acc_t* gbase = grad_src != nullptr ? grad_src + n * plane * C + c0 : nullptr;
       const acc_t* cam = cams + n * kCamStride;
-      for (int64_t pix = 0; pix < HW; ++pix) {
-        bool any = false;
-        for (int64_t o = 0; o < Cout; ++o) {
-          g[o] = acc_t(go[o * HW + pix]);
-          any = any || g[o] != acc_t(0);
+      for (int64_t pb = 0; pb < pixel_blocks; ++pb) {
+        const int64_t p0 = pb * kBlockPixels;
+        const int64_t P = std::min<int64_t>(HW - p0, kBlockPixels);
+        for (int64_t p = 0; p < P; ++p) {
+          const int64_t pix = p0 + p;
+          const int i = static_cast<int>(pix / W);
+          const int j = static_cast<int>(pix - int64_t(i) * W);
+          const EpipolarPoint<acc_t> g =
+              epipolar_point<acc_t>(cam, acc_t(j) + acc_t(0.5), acc_t(i) + acc_t(0.5), hyp[n * HW + pix]);
+          for (int k = 0; k < K; ++k) {
+            const acc_t off = acc_t(k - kTapCenter);
+            valid[p * K + k] =
+                g.in_front && bilinear_corners<acc_t>(g.px + off * g.ux, g.py + off * g.uy, Hs, Ws, taps[p * K + k]);
+          }
         }
-        if (!any) continue;
-        const int i = static_cast<int>(pix / W);
-        const int j = static_cast<int>(pix - int64_t(i) * W);
-        const EpipolarPoint<acc_t> geo =
-            epipolar_point<acc_t>(cam, acc_t(j) + acc_t(0.5), acc_t(i) + acc_t(0.5), hyp[n * HW + pix]);
-        if (!geo.in_front) continue;
-        for (int k = 0; k < K; ++k) {
-          const acc_t off = acc_t(k - kTapCenter);
-          Bilinear<acc_t> s;
-          if (!bilinear_corners<acc_t>(geo.px + off * geo.ux, geo.py + off * geo.uy, Hs, Ws, s)) continue;
-          for (int64_t c = c0; c < c1; ++c) {
-            const int64_t nc = n * C + c;
-            if (gw_part != nullptr) {
-              const acc_t v = bilinear_read<acc_t>(src + nc * plane, s);
-              acc_t* gwk = gw_part + (nc * K + k) * Cout;  // [N, C, K, Cout]
-              for (int64_t o = 0; o < Cout; ++o) gwk[o] += g[o] * v;
-            }
-            if (grad_src != nullptr) {
-              const acc_t* wkc = wpack + (int64_t(k) * C + c) * Cout;
-              acc_t tsum = 0;
-              for (int64_t o = 0; o < Cout; ++o) tsum += g[o] * wkc[o];
-              acc_t* gs = grad_src + nc * plane;
-              for (int q = 0; q < 4; ++q) {
-                if (s.w[q] != acc_t(0)) gs[s.off[q]] += s.w[q] * tsum;
+        const at::Tensor go = go_n.narrow(1, p0, P);  // [Cout, P], rows HW apart
+        if (gw_part != nullptr) {
+          for (int64_t p = 0; p < P; ++p) {
+            for (int k = 0; k < K; ++k) {
+              acc_t* v = cp + p * KB + int64_t(k) * cb;
+              if (!valid[p * K + k]) {
+                std::fill(v, v + cb, acc_t(0));
+                continue;
               }
+              const Bilinear<acc_t>& s = taps[p * K + k];
+              const acc_t *q0 = base + int64_t(s.off[0]) * C, *q1 = base + int64_t(s.off[1]) * C,
+                          *q2 = base + int64_t(s.off[2]) * C, *q3 = base + int64_t(s.off[3]) * C;
+              if (all) {
+                gather_channels<acc_t, FIXED_C>(v, q0, q1, q2, q3, s, C);
+              } else {
+                gather_channels<acc_t, 0>(v, q0, q1, q2, q3, s, cb);
+              }
+            }
+          }
+          gw_blk.addmm_(go, cols.narrow(0, 0, P));
+        }
+        if (grad_src != nullptr) {
+          at::Tensor gcols = cols.narrow(0, 0, P);
+          at::mm_out(gcols, go.t(), w_blk);  // [P, K*cb]
+          for (int64_t p = 0; p < P; ++p) {
+            for (int k = 0; k < K; ++k) {
+              if (!valid[p * K + k]) continue;
+              const Bilinear<acc_t>& s = taps[p * K + k];
+              scatter_channels<acc_t, FIXED_C>(gbase, cp + p * KB + int64_t(k) * cb, s, C, all ? C : cb, all);
             }
           }
         }
@@ -234,19 +262,37 @@ void epipolar_conv_backward_cpu(const at::Tensor& grad_out, const at::Tensor& sr
   const int Hs = static_cast<int>(src.size(2)), Ws = static_cast<int>(src.size(3));
   const int H = static_cast<int>(grad_out.size(2)), W = static_cast<int>(grad_out.size(3));
   const int K = static_cast<int>(weight.size(2));
+  // channel blocks per image: enough items for every thread, as few as possible (each block
+  // recomputes the geometry and the bilinear corners)
+  const int64_t threads = std::max<int64_t>(1, at::get_num_threads());
+  const int64_t blocks = std::min<int64_t>(C, (threads + N - 1) / N);
+  const int64_t per_block = (C + blocks - 1) / blocks;
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, src.scalar_type(), "epipolar_conv_backward_cpu", [&] {
     using acc_t = at::opmath_type<scalar_t>;
-    const at::Tensor wpack = pack_weight(weight, hyp.scalar_type());
+    const at::ScalarType acc = hyp.scalar_type();
+    const at::Tensor w_acc = weight.to(acc);
+    const at::Tensor go = grad_out.to(acc).contiguous().view({N, Cout, int64_t(H) * W});
+    const at::Tensor src_nhwc = src.permute({0, 2, 3, 1}).to(acc).contiguous();
+    at::Tensor gs_nhwc;
+    if (grad_src.defined()) gs_nhwc = at::zeros({N, Hs, Ws, C}, hyp.options());
+    // per image, the blocks' [Cout, K, cb] weight-gradient slices one after another
     at::Tensor gw_part;
-    if (grad_weight.defined()) gw_part = at::zeros({N, C, K, Cout}, hyp.options());
-    IBMVS_SIZE_SWITCH(Cout, [&] {
-      backward_impl<scalar_t, acc_t, FIXED>(grad_out.data_ptr<scalar_t>(), src.data_ptr<scalar_t>(),
-                                            hyp.data_ptr<acc_t>(), cams.data_ptr<acc_t>(), wpack.data_ptr<acc_t>(),
-                                            grad_src.defined() ? grad_src.data_ptr<acc_t>() : nullptr,
-                                            gw_part.defined() ? gw_part.data_ptr<acc_t>() : nullptr, N, C, Hs, Ws,
-                                            H, W, Cout, K);
+    if (grad_weight.defined()) gw_part = at::zeros({N, C * K * Cout}, hyp.options());
+    IBMVS_SIZE_SWITCH(C, [&] {
+      backward_impl<acc_t, FIXED>(go, src_nhwc.data_ptr<acc_t>(), hyp.data_ptr<acc_t>(), cams.data_ptr<acc_t>(),
+                                  w_acc, gs_nhwc.defined() ? gs_nhwc.data_ptr<acc_t>() : nullptr,
+                                  gw_part.defined() ? gw_part.data_ptr<acc_t>() : nullptr, N, C, Hs, Ws, H, W, K,
+                                  blocks, per_block);
     });
-    if (grad_weight.defined()) grad_weight.add_(gw_part.sum(0).permute({2, 0, 1}));  // [C,K,Cout] -> [Cout,C,K]
+    if (grad_src.defined()) grad_src.add_(gs_nhwc.permute({0, 3, 1, 2}));
+    if (grad_weight.defined()) {
+      const at::Tensor total = gw_part.sum(0);
+      for (int64_t c0 = 0; c0 < C; c0 += per_block) {
+        const int64_t cb = std::min<int64_t>(C - c0, per_block);
+        const at::Tensor slice = total.narrow(0, c0 * K * Cout, cb * K * Cout).view({Cout, K, cb});
+        grad_weight.narrow(1, c0, cb).add_(slice.permute({0, 2, 1}));  // -> [Cout, cb, K]
+      }
+    }
   });
 }
 

@@ -130,16 +130,27 @@ def test_cpu_deform_conv_odd_sizes_taps_and_noncontiguous(ext):
 
 
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-10), (torch.float32, 2e-4), (torch.bfloat16, 3e-2)])
-def test_cpu_deform_conv_over_several_pixel_blocks(ext, dtype, tol):
-    # 23 x 29 = 667 output pixels per image: the CPU forward's blocks of 256 pixels, the last one
+@pytest.mark.parametrize("threads", [1, 5])
+def test_cpu_deform_conv_over_several_pixel_blocks(ext, dtype, tol, threads):
+    # 23 x 29 = 667 output pixels per image: the CPU kernels' blocks of 256 pixels, the last one
     # partial, in both images; C = 8 takes the compile-time channel count; bfloat16 goes through
-    # the float32 buffer of each block
+    # float32 buffers. With 5 threads the backward splits each image's 8 channels into blocks of
+    # 3, 3 and 2 (the run-time channel loops).
     case = make_case(N=2, C=8, Hs=26, Ws=30, H=23, W=29, Cout=6, seed=5, dtype=dtype)
     exact = {k: (None if v is None else v.double()) for k, v in case.items()}
-    expected = ref.epipolar_deform_conv(**exact)
-    out = ext.epipolar_deform_conv(**case)
+    cot = torch.randn(2, 6, 23, 29, dtype=torch.float64).to(dtype).double()  # representable in dtype
+    out_ref, g_ref, _ = run_conv(ref.epipolar_deform_conv, exact, cot)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        out, g_ext, _ = run_conv(ext.epipolar_deform_conv, case, cot)
+    finally:
+        torch.set_num_threads(before)
     assert out.dtype == dtype and out.shape == (2, 6, 23, 29)
-    assert_close_scaled(out, expected, tol, f"forward {dtype}")
+    assert_close_scaled(out, out_ref, tol, f"forward {dtype}")
+    for name in g_ref:
+        assert g_ext[name].dtype == dtype
+        assert_close_scaled(g_ext[name], g_ref[name], tol, f"grad {name} {dtype}")
 
 
 def test_sampling_layout_is_what_each_backend_reads_without_a_copy(ext, monkeypatch):

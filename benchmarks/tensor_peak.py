@@ -28,7 +28,7 @@ import torch
 from ibmvs.bench import load_bench_model, parse_resolution
 from ibmvs.geometry import intrinsic_matrix
 from ibmvs.memtrace import trace_peak
-from ibmvs.model import ViewCameras, auto_image_chunk, auto_source_chunk, estimate_depth
+from ibmvs.model import ViewCameras, auto_image_chunk, auto_source_chunk, estimate_depth, use_channels_last
 
 #: (label, source_chunk, image_chunk); None = the automatic choice of reconstruct / bench.
 CONFIGS = (("all sources, all images per batch", 0, 0), ("auto source chunk, all images", None, 0),
@@ -80,7 +80,7 @@ def main(argv=None) -> int:
     device = torch.device(args.device)
     model, _, _ = load_bench_model(None, device)
     inputs = view_inputs(W, H, args.sources, device)
-    if device.type == "cuda":  # channels-last weights and reference image, as bench on CUDA
+    if use_channels_last(device):  # channels-last weights and reference image, as bench and reconstruct
         model.to(memory_format=torch.channels_last)
         inputs = (inputs[0].contiguous(memory_format=torch.channels_last), *inputs[1:])
     input_bytes = sum(x.numel() * x.element_size() for x in inputs[:2])

@@ -32,7 +32,7 @@ from ibmvs.bench import BenchConfig, format_report, jsonable, parse_resolution, 
 @click.option("--cudnn-benchmark/--no-cudnn-benchmark", default=True, show_default=True,
               help="torch.backends.cudnn.benchmark (autotuned convolutions).")
 @click.option("--channels-last/--no-channels-last", default=None,
-              help="Channels-last (NHWC) weights and inputs [default: on CUDA, as reconstruct].")
+              help="Channels-last (NHWC) weights and inputs [default: on, as reconstruct].")
 @click.option("--source-chunk", type=click.IntRange(min=0), default=None,
               help="Sources per D-Net/W-Net batch, 0 = all [default: by image size, as reconstruct].")
 @click.option("--profile/--no-profile", default=True, show_default=True, help="Per-stage breakdown (one extra view).")

@@ -60,7 +60,8 @@ std::vector<at::Tensor> epipolar_deform_conv_backward(const at::Tensor& grad_out
 // float64 features, float32 otherwise); weight [Cout, C, K] and bias [Cout] (or undefined) in the
 // dtype of src.
 
-//! out [N, Cout, H, W] (dtype of src, preallocated) = the convolution.
+//! out [N, Cout, H, W] (dtype of src, preallocated; NCHW- or channels-last-contiguous, src in any
+//! layout) = the convolution.
 void epipolar_conv_forward_cpu(const at::Tensor& src, const at::Tensor& hyp, const at::Tensor& cams,
                                const at::Tensor& weight, const at::Tensor& bias, at::Tensor& out);
 

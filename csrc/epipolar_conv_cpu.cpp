@@ -2,9 +2,10 @@
 //
 // Forward: at::parallel_for over blocks of kBlockPixels output pixels of one image. Each pixel
 // computes its geometry once, then for each tap the four bilinear corners, and gathers the C
-// channels from a channels-last copy of the features (one contiguous row per corner) into a column
-// buffer cols [P, K*C]; one BLAS call then writes the block's outputs, out[n, :, block] =
-// w [Cout, K*C] @ cols^T (weights repacked as [K][C][Cout]). The BLAS kernel is vectorised for the
+// channels from channels-last features (one contiguous row per corner; NCHW input is copied) into
+// a column buffer cols [P, K*C]; one BLAS call then writes the block's outputs, out[n, :, block] =
+// w [Cout, K*C] @ cols^T into an NCHW output, or out[n, block, :] = cols @ w^T into a channels-last
+// one (weights repacked as [K][C][Cout]). The BLAS kernel is vectorised for the
 // machine it runs on, while this file is compiled for the baseline ISA: against the per-tap
 // multiply-add it replaced, 974 -> 562 ms at 640x480 with C = Cout = 8 and 232 -> 133 ms at
 // 160x120 with C = Cout = 32 (benchmarks/bench_ops.py --device cpu, 2-core AVX2 VM, 2026-12-18).
@@ -79,16 +80,18 @@ void forward_impl(const acc_t* src, const acc_t* hyp, const acc_t* cams, const a
   const int64_t HW = int64_t(H) * W;
   const int64_t plane = int64_t(Hs) * Ws;
   const int64_t KC = int64_t(K) * C;
-  const at::Tensor w_t = wpack.view({KC, Cout}).t();  // [Cout, K*C]
   const int64_t blocks = (HW + kBlockPixels - 1) / kBlockPixels;  // per image
   const bool direct = out.scalar_type() == wpack.scalar_type();  // else via an acc_t buffer
-  const at::Tensor out3 = out.view({N, Cout, HW});
-  const at::Tensor bias_col = bias.defined() ? bias.view({Cout, 1}) : at::Tensor();
+  // NCHW: out[n, :, block] = w [Cout, K*C] @ cols^T; channels-last: out[n, block, :] = cols @ w^T
+  const bool nhwc = !out.is_contiguous();
+  const at::Tensor out3 = nhwc ? out.permute({0, 2, 3, 1}).view({N, HW, Cout}) : out.view({N, Cout, HW});
+  const at::Tensor w_kc = wpack.view({KC, Cout});
+  const at::Tensor bias_b = bias.defined() ? (nhwc ? bias.view({1, Cout}) : bias.view({Cout, 1})) : at::Tensor();
   at::parallel_for(0, N * blocks, 1, [&](int64_t begin, int64_t end) {
     // the few ATen calls per block are this op's internals: kept out of a profiler's trace
     const at::DisableRecordFunctionGuard not_recorded;
     const at::Tensor cols = at::empty({kBlockPixels, KC}, wpack.options());
-    const at::Tensor buffer = direct ? at::Tensor() : at::empty({Cout, kBlockPixels}, wpack.options());
+    const at::Tensor buffer = direct ? at::Tensor() : at::empty({Cout * kBlockPixels}, wpack.options());
     acc_t* const cp = cols.data_ptr<acc_t>();
     for (int64_t item = begin; item < end; ++item) {
       const int64_t n = item / blocks;
@@ -119,24 +122,22 @@ void forward_impl(const acc_t* src, const acc_t* hyp, const acc_t* cams, const a
                                           base + int64_t(s.off[2]) * C, base + int64_t(s.off[3]) * C, s, C);
         }
       }
-      const at::Tensor cols_t = cols.narrow(0, 0, P).t();  // [K*C, P]
-      at::Tensor dst = out3.select(0, n).narrow(1, p0, P);  // [Cout, P], rows HW apart
-      at::Tensor acc = direct ? dst : buffer.narrow(1, 0, P);
-      at::mm_out(acc, w_t, cols_t);  // single-threaded inside the parallel region
-      if (bias_col.defined()) acc.add_(bias_col);
+      const at::Tensor block = cols.narrow(0, 0, P);  // [P, K*C]
+      // [P, Cout] rows Cout apart, or [Cout, P] rows HW apart
+      at::Tensor dst = nhwc ? out3.select(0, n).narrow(0, p0, P) : out3.select(0, n).narrow(1, p0, P);
+      at::Tensor acc = direct ? dst : buffer.narrow(0, 0, P * Cout).view(dst.sizes());
+      // single-threaded inside the parallel region
+      if (nhwc) {
+        at::mm_out(acc, block, w_kc);
+      } else {
+        at::mm_out(acc, w_kc.t(), block.t());
+      }
+      if (bias_b.defined()) acc.add_(bias_b);
       if (!direct) dst.copy_(acc);
     }
   });
 }
 
-//! Backward on channels-last features `src` [N, Hs, Ws, C] and `grad_out` [N, Cout, H*W], all
-//! acc_t. Work items are (image n, block of channels [c0, c1)); an item walks the image's output
-//! pixels in blocks of kBlockPixels and, per block, (1) computes the bilinear corners of every tap,
-//! (2) for the weights, gathers the samples of its channels into cols [P, K*cb] and adds
-//! g [Cout, P] @ cols to its own slice of `gw_part`, (3) for the features, computes the column
-//! gradients gcols = g^T @ w [P, K*cb] and scatters them into its channels of `grad_src`
-//! [N, Hs, Ws, C]. Items own disjoint outputs: no races, no atomics. FIXED_C > 0: C is that
-//! constant (the channel loops of an item that holds all channels unroll).
 template <typename acc_t, int FIXED_C>
 void backward_impl(const at::Tensor& grad_out, const acc_t* src, const acc_t* hyp, const acc_t* cams,
                    const at::Tensor& weight, acc_t* grad_src, acc_t* gw_part, int64_t N, int64_t C_rt, int Hs,

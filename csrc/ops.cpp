@@ -105,9 +105,9 @@ at::Tensor epipolar_deform_conv_forward(const at::Tensor& src_feat, const at::Te
                                         const std::optional<at::Tensor>& bias) {
   const bool has_bias = bias.has_value() && bias->defined();
   const ConvDims d = check_conv_args(src_feat, inv_depth, K_ref_inv, K_src, R, t, weight, has_bias ? &*bias : nullptr);
-  // CUDA reads channels-last features as they are (and writes a channels-last output); every
-  // other layout is made contiguous (NCHW) first
-  const bool nhwc = on_cuda_kernels(src_feat) && !src_feat.is_contiguous() &&
+  // the CPU and the CUDA kernels read channels-last features as they are (and write a
+  // channels-last output); every other layout is made contiguous (NCHW) first
+  const bool nhwc = (on_cuda_kernels(src_feat) || src_feat.is_cpu()) && !src_feat.is_contiguous() &&
                     src_feat.is_contiguous(at::MemoryFormat::ChannelsLast);
   at::Tensor out = at::empty({d.N, d.Cout, d.H, d.W},
                              src_feat.options().memory_format(nhwc ? at::MemoryFormat::ChannelsLast
@@ -156,7 +156,8 @@ std::vector<at::Tensor> epipolar_deform_conv_backward(const at::Tensor& grad_out
     const at::Tensor g = grad_out.to(src_feat.scalar_type()).contiguous();
     const at::Tensor hyp = inv_depth.to(acc).reshape({d.N, d.H * d.W}).contiguous();
     const at::Tensor cams = epipolar_cameras(K_ref_inv, K_src, R, t, acc);
-    const at::Tensor src = src_feat.contiguous();
+    // the CPU kernel takes any layout (it makes its own channels-last copy)
+    const at::Tensor src = on_cuda_kernels(src_feat) ? src_feat.contiguous() : src_feat;
     const at::Tensor w = weight.contiguous();
     if (on_cuda_kernels(src)) {
 #ifdef IBMVS_WITH_CUDA

@@ -118,7 +118,7 @@ class BenchConfig:
 
     channels_last: bool | None = None
     """Run the network with channels-last (NHWC) weights and inputs; None = as ``reconstruct``
-    does (:func:`ibmvs.model.use_channels_last`: on CUDA)."""
+    does (:func:`ibmvs.model.use_channels_last`: on CUDA and the CPU)."""
 
     source_chunk: int | None = None
     """Sources per D-Net/W-Net batch (:attr:`IBMVS.source_chunk`, 0 = all); None = as

@@ -156,13 +156,26 @@ def test_cpu_deform_conv_over_several_pixel_blocks(ext, dtype, tol, threads):
 def test_sampling_layout_is_what_each_backend_reads_without_a_copy(ext, monkeypatch):
     x = torch.randn(2, 8, 5, 7).contiguous(memory_format=torch.channels_last)
     assert ops.sampling_layout(x, backend="torch") is x  # grid_sample takes either layout
-    y = ops.sampling_layout(x, backend="ext")  # the CPU kernel reads NCHW
-    assert y.is_contiguous() and torch.equal(y, x)
-    monkeypatch.setenv("IBMVS_NHWC_KERNEL", "1")  # only CUDA has the NHWC kernel
-    assert ops.sampling_layout(x, backend="ext").is_contiguous()
-    case = make_case(N=2, C=8, Hs=5, Ws=7, dtype=torch.float32)
-    a = ext.epipolar_deform_conv(**dict(case, src_feat=case["src_feat"].contiguous(memory_format=torch.channels_last)))
-    assert torch.equal(a, ext.epipolar_deform_conv(**case))
+    assert ops.sampling_layout(x, backend="ext") is x  # the CPU kernel reads NHWC as it is
+    odd = x.permute(0, 1, 3, 2)  # neither layout
+    assert ops.sampling_layout(odd, backend="ext").is_contiguous()
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-10), (torch.bfloat16, 3e-2)])
+def test_cpu_deform_conv_channels_last_in_and_out(ext, dtype, tol):
+    # channels-last features give a channels-last output with the values of the NCHW path, and the
+    # same gradients; 23 x 29 pixels: several blocks of the forward, the last one partial
+    case = make_case(N=2, C=8, Hs=26, Ws=30, H=23, W=29, Cout=6, seed=7, dtype=dtype)
+    exact = {k: (None if v is None else v.double()) for k, v in case.items()}
+    cot = torch.randn(2, 6, 23, 29, dtype=torch.float64).to(dtype).double()
+    out_ref, g_ref, _ = run_conv(ref.epipolar_deform_conv, exact, cot)
+    nhwc = dict(case, src_feat=case["src_feat"].contiguous(memory_format=torch.channels_last))
+    out, g_ext, _ = run_conv(ext.epipolar_deform_conv, nhwc, cot)
+    assert out.is_contiguous(memory_format=torch.channels_last) and not out.is_contiguous()
+    assert_close_scaled(out, ext.epipolar_deform_conv(**case), tol, "against the NCHW path")
+    assert_close_scaled(out, out_ref, tol, f"forward {dtype}")
+    for name in g_ref:
+        assert_close_scaled(g_ext[name], g_ref[name], tol, f"grad {name} {dtype}")
 
 
 def test_cpu_deform_conv_gradcheck(ext):

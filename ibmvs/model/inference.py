@@ -42,8 +42,9 @@ def auto_image_chunk(height: int, width: int, images: int) -> int:
 def use_channels_last(device: torch.device) -> bool:
     """Whether inference on ``device`` runs channels-last (NHWC): on CUDA, where cuDNN's
     convolutions were faster with it (benchmarks/README.md, H200: 553 vs 672 ms per 1984x1312
-    view); not on the CPU."""
-    return torch.device(device).type == "cuda"
+    view), and on the CPU, where oneDNN's were (2-core VM, 640x480: 33-37 vs 41-43 s per view;
+    the compiled sampling reads and writes NHWC there as well)."""
+    return torch.device(device).type in ("cuda", "cpu")
 
 
 @torch.inference_mode()

@@ -315,9 +315,11 @@ def nhwc_kernel_enabled() -> bool:
 
 def sampling_layout(src_feat: torch.Tensor) -> torch.Tensor:
     """``src_feat`` in the memory layout the compiled sampling reads without copying it: channels-last
-    as it is for the NHWC kernel (CUDA, :func:`nhwc_kernel_enabled`), else contiguous (NCHW)."""
-    if src_feat.is_cuda and nhwc_kernel_enabled():
-        return src_feat
+    as it is on the CPU and for the NHWC kernel (CUDA, :func:`nhwc_kernel_enabled`), else contiguous
+    (NCHW)."""
+    if src_feat.device.type == "cpu" or (src_feat.is_cuda and nhwc_kernel_enabled()):
+        if src_feat.dim() == 4 and src_feat.is_contiguous(memory_format=torch.channels_last):
+            return src_feat
     return src_feat.contiguous()
 
 

@@ -68,8 +68,8 @@ inline void scatter_channels(acc_t* __restrict__ g, const acc_t* __restrict__ t,
   }
 }
 
-//! Forward on channels-last features `src` [N, Hs, Ws, C] (acc_t) into the NCHW `out`
-//! [N, Cout, H, W]; `wpack` [K, C, Cout] and `bias` [Cout] (or undefined) in acc_t. FIXED_C > 0:
+//! Forward on channels-last features `src` [N, Hs, Ws, C] (acc_t) into `out` [N, Cout, H, W]
+//! (NCHW- or channels-last-contiguous); `wpack` [K, C, Cout] and `bias` [Cout] (or undefined) in acc_t. FIXED_C > 0:
 //! C is that constant.
 template <typename acc_t, int FIXED_C>
 void forward_impl(const acc_t* src, const acc_t* hyp, const acc_t* cams, const at::Tensor& wpack,

@@ -33,38 +33,78 @@ namespace {
 //! Output pixels per block of the forward (its column buffer: kBlockPixels x K*C values).
 constexpr int64_t kBlockPixels = 256;
 
-//! v[c] = sum_q w_q p_q[c] for the four corner rows of an NHWC image (contiguous channels);
-//! FIXED_C > 0: C is that constant.
-template <typename acc_t, int FIXED_C>
-inline void gather_channels(acc_t* __restrict__ v, const acc_t* __restrict__ p0, const acc_t* __restrict__ p1,
-                            const acc_t* __restrict__ p2, const acc_t* __restrict__ p3, const Bilinear<acc_t>& s,
-                            int64_t C) {
-  const acc_t w0 = s.w[0], w1 = s.w[1], w2 = s.w[2], w3 = s.w[3];
-  if constexpr (FIXED_C > 0) {
-#pragma GCC unroll 32
-    for (int c = 0; c < FIXED_C; ++c) v[c] = w0 * p0[c] + w1 * p1[c] + w2 * p2[c] + w3 * p3[c];
-  } else {
-    for (int64_t c = 0; c < C; ++c) v[c] = w0 * p0[c] + w1 * p1[c] + w2 * p2[c] + w3 * p3[c];
+//! The bilinear corners of every tap of pixels p0 .. p0 + P - 1 of one image (camera `cam`,
+//! hypotheses `hyp` [H*W]); valid[p * K + k] is false where the pixel's point is behind the source
+//! camera or the tap falls outside the image (its corners are then not written).
+template <typename acc_t>
+void block_taps(const acc_t* cam, const acc_t* hyp, int64_t p0, int64_t P, int W, int Hs, int Ws, int K,
+                Bilinear<acc_t>* taps, uint8_t* valid) {
+  for (int64_t p = 0; p < P; ++p) {
+    const int64_t pix = p0 + p;
+    const int i = static_cast<int>(pix / W);
+    const int j = static_cast<int>(pix - int64_t(i) * W);
+    const EpipolarPoint<acc_t> g = epipolar_point<acc_t>(cam, acc_t(j) + acc_t(0.5), acc_t(i) + acc_t(0.5), hyp[pix]);
+    for (int k = 0; k < K; ++k) {
+      const acc_t off = acc_t(k - kTapCenter);
+      valid[p * K + k] =
+          g.in_front && bilinear_corners<acc_t>(g.px + off * g.ux, g.py + off * g.uy, Hs, Ws, taps[p * K + k]);
+    }
   }
 }
 
-//! row_q[c] += w_q t[c] for the four corner rows (channel stride 1, pixel stride C) of an NHWC
-//! gradient; `cb` channels, or the compile-time FIXED_C when `fixed`.
+//! cols [P, K, cb]: the bilinear samples of channels-last features `base` (pixel stride C, the
+//! block's first channel at offset 0) at every tap, zero for invalid taps. cb == FIXED_C > 0: the
+//! channel loop has that compile-time length.
 template <typename acc_t, int FIXED_C>
-inline void scatter_channels(acc_t* __restrict__ g, const acc_t* __restrict__ t, const Bilinear<acc_t>& s,
-                             int64_t C, int64_t cb, bool fixed) {
-  for (int q = 0; q < 4; ++q) {
-    const acc_t w = s.w[q];
-    if (w == acc_t(0)) continue;
-    acc_t* __restrict__ row = g + int64_t(s.off[q]) * C;
+void gather_block(acc_t* __restrict__ cols, const Bilinear<acc_t>* taps, const uint8_t* valid, int64_t P, int K,
+                  const acc_t* base, int64_t C, int64_t cb) {
+  const bool fixed = FIXED_C > 0 && cb == FIXED_C;
+  for (int64_t t = 0; t < P * K; ++t) {
+    acc_t* __restrict__ v = cols + t * cb;
+    if (!valid[t]) {
+      std::fill(v, v + cb, acc_t(0));
+      continue;
+    }
+    const Bilinear<acc_t>& s = taps[t];
+    const acc_t w0 = s.w[0], w1 = s.w[1], w2 = s.w[2], w3 = s.w[3];
+    const acc_t* __restrict__ q0 = base + int64_t(s.off[0]) * C;
+    const acc_t* __restrict__ q1 = base + int64_t(s.off[1]) * C;
+    const acc_t* __restrict__ q2 = base + int64_t(s.off[2]) * C;
+    const acc_t* __restrict__ q3 = base + int64_t(s.off[3]) * C;
     if constexpr (FIXED_C > 0) {
       if (fixed) {
 #pragma GCC unroll 32
-        for (int c = 0; c < FIXED_C; ++c) row[c] += w * t[c];
+        for (int c = 0; c < FIXED_C; ++c) v[c] = w0 * q0[c] + w1 * q1[c] + w2 * q2[c] + w3 * q3[c];
         continue;
       }
     }
-    for (int64_t c = 0; c < cb; ++c) row[c] += w * t[c];
+    for (int64_t c = 0; c < cb; ++c) v[c] = w0 * q0[c] + w1 * q1[c] + w2 * q2[c] + w3 * q3[c];
+  }
+}
+
+//! The adjoint of gather_block: adds the column gradients gcols [P, K, cb] into the channels-last
+//! gradient `base` (pixel stride C) with the bilinear weights.
+template <typename acc_t, int FIXED_C>
+void scatter_block(acc_t* base, const acc_t* __restrict__ gcols, const Bilinear<acc_t>* taps, const uint8_t* valid,
+                   int64_t P, int K, int64_t C, int64_t cb) {
+  const bool fixed = FIXED_C > 0 && cb == FIXED_C;
+  for (int64_t t = 0; t < P * K; ++t) {
+    if (!valid[t]) continue;
+    const Bilinear<acc_t>& s = taps[t];
+    const acc_t* __restrict__ g = gcols + t * cb;
+    for (int q = 0; q < 4; ++q) {
+      const acc_t w = s.w[q];
+      if (w == acc_t(0)) continue;
+      acc_t* __restrict__ row = base + int64_t(s.off[q]) * C;
+      if constexpr (FIXED_C > 0) {
+        if (fixed) {
+#pragma GCC unroll 32
+          for (int c = 0; c < FIXED_C; ++c) row[c] += w * g[c];
+          continue;
+        }
+      }
+      for (int64_t c = 0; c < cb; ++c) row[c] += w * g[c];
+    }
   }
 }
 
@@ -92,36 +132,14 @@ void forward_impl(const acc_t* src, const acc_t* hyp, const acc_t* cams, const a
     const at::DisableRecordFunctionGuard not_recorded;
     const at::Tensor cols = at::empty({kBlockPixels, KC}, wpack.options());
     const at::Tensor buffer = direct ? at::Tensor() : at::empty({Cout * kBlockPixels}, wpack.options());
-    acc_t* const cp = cols.data_ptr<acc_t>();
+    std::vector<Bilinear<acc_t>> taps(kBlockPixels * K);
+    std::vector<uint8_t> valid(kBlockPixels * K);
     for (int64_t item = begin; item < end; ++item) {
       const int64_t n = item / blocks;
       const int64_t p0 = (item - n * blocks) * kBlockPixels;
       const int64_t P = std::min<int64_t>(HW - p0, kBlockPixels);
-      const acc_t* base = src + n * plane * C;
-      const acc_t* cam = cams + n * kCamStride;
-      for (int64_t p = 0; p < P; ++p) {
-        acc_t* row = cp + p * KC;
-        const int64_t pix = p0 + p;
-        const int i = static_cast<int>(pix / W);
-        const int j = static_cast<int>(pix - int64_t(i) * W);
-        const EpipolarPoint<acc_t> g =
-            epipolar_point<acc_t>(cam, acc_t(j) + acc_t(0.5), acc_t(i) + acc_t(0.5), hyp[n * HW + pix]);
-        if (!g.in_front) {
-          std::fill(row, row + KC, acc_t(0));
-          continue;
-        }
-        for (int k = 0; k < K; ++k) {
-          const acc_t off = acc_t(k - kTapCenter);
-          acc_t* v = row + int64_t(k) * C;
-          Bilinear<acc_t> s;
-          if (!bilinear_corners<acc_t>(g.px + off * g.ux, g.py + off * g.uy, Hs, Ws, s)) {
-            std::fill(v, v + C, acc_t(0));
-            continue;
-          }
-          gather_channels<acc_t, FIXED_C>(v, base + int64_t(s.off[0]) * C, base + int64_t(s.off[1]) * C,
-                                          base + int64_t(s.off[2]) * C, base + int64_t(s.off[3]) * C, s, C);
-        }
-      }
+      block_taps<acc_t>(cams + n * kCamStride, hyp + n * HW, p0, P, W, Hs, Ws, K, taps.data(), valid.data());
+      gather_block<acc_t, FIXED_C>(cols.data_ptr<acc_t>(), taps.data(), valid.data(), P, K, src + n * plane * C, C, C);
       const at::Tensor block = cols.narrow(0, 0, P);  // [P, K*C]
       // [P, Cout] rows Cout apart, or [Cout, P] rows HW apart
       at::Tensor dst = nhwc ? out3.select(0, n).narrow(0, p0, P) : out3.select(0, n).narrow(1, p0, P);
@@ -155,10 +173,8 @@ void backward_impl(const at::Tensor& grad_out, const acc_t* src, const acc_t* hy
     for (int64_t item = begin; item < end; ++item) {
       const int64_t n = item / blocks;
       const int64_t c0 = (item - n * blocks) * per_block;
-      const int64_t cb = std::min<int64_t>(C, c0 + per_block) - c0;
-      if (cb <= 0) continue;
+      const int64_t cb = std::min<int64_t>(C - c0, per_block);
       const int64_t KB = int64_t(K) * cb;
-      const bool all = cb == C;  // FIXED_C applies to the channel loops
       const at::Tensor w_blk = w_kc.narrow(2, c0, cb).reshape({Cout, KB});  // [Cout, K*cb]
       const at::Tensor cols = at::empty({kBlockPixels, KB}, weight.options());
       acc_t* const cp = cols.data_ptr<acc_t>();
@@ -166,55 +182,20 @@ void backward_impl(const at::Tensor& grad_out, const acc_t* src, const acc_t* hy
       at::Tensor gw_blk;
       if (gw_part != nullptr) gw_blk = at::from_blob(gw_part + (n * C + c0) * K * Cout, {Cout, KB}, weight.options());
       const at::Tensor go_n = grad_out.select(0, n);  // [Cout, HW]
-      const acc_t* base = src + n * plane * C + c0;
-      acc_t* gbase = grad_src != nullptr ? grad_src + n * plane * C + c0 : nullptr;
-      const acc_t* cam = cams + n * kCamStride;
       for (int64_t pb = 0; pb < pixel_blocks; ++pb) {
         const int64_t p0 = pb * kBlockPixels;
         const int64_t P = std::min<int64_t>(HW - p0, kBlockPixels);
-        for (int64_t p = 0; p < P; ++p) {
-          const int64_t pix = p0 + p;
-          const int i = static_cast<int>(pix / W);
-          const int j = static_cast<int>(pix - int64_t(i) * W);
-          const EpipolarPoint<acc_t> g =
-              epipolar_point<acc_t>(cam, acc_t(j) + acc_t(0.5), acc_t(i) + acc_t(0.5), hyp[n * HW + pix]);
-          for (int k = 0; k < K; ++k) {
-            const acc_t off = acc_t(k - kTapCenter);
-            valid[p * K + k] =
-                g.in_front && bilinear_corners<acc_t>(g.px + off * g.ux, g.py + off * g.uy, Hs, Ws, taps[p * K + k]);
-          }
-        }
+        block_taps<acc_t>(cams + n * kCamStride, hyp + n * HW, p0, P, W, Hs, Ws, K, taps.data(), valid.data());
         const at::Tensor go = go_n.narrow(1, p0, P);  // [Cout, P], rows HW apart
+        const at::Tensor block = cols.narrow(0, 0, P);  // [P, K*cb]
         if (gw_part != nullptr) {
-          for (int64_t p = 0; p < P; ++p) {
-            for (int k = 0; k < K; ++k) {
-              acc_t* v = cp + p * KB + int64_t(k) * cb;
-              if (!valid[p * K + k]) {
-                std::fill(v, v + cb, acc_t(0));
-                continue;
-              }
-              const Bilinear<acc_t>& s = taps[p * K + k];
-              const acc_t *q0 = base + int64_t(s.off[0]) * C, *q1 = base + int64_t(s.off[1]) * C,
-                          *q2 = base + int64_t(s.off[2]) * C, *q3 = base + int64_t(s.off[3]) * C;
-              if (all) {
-                gather_channels<acc_t, FIXED_C>(v, q0, q1, q2, q3, s, C);
-              } else {
-                gather_channels<acc_t, 0>(v, q0, q1, q2, q3, s, cb);
-              }
-            }
-          }
-          gw_blk.addmm_(go, cols.narrow(0, 0, P));
+          gather_block<acc_t, FIXED_C>(cp, taps.data(), valid.data(), P, K, src + n * plane * C + c0, C, cb);
+          gw_blk.addmm_(go, block);
         }
         if (grad_src != nullptr) {
-          at::Tensor gcols = cols.narrow(0, 0, P);
-          at::mm_out(gcols, go.t(), w_blk);  // [P, K*cb]
-          for (int64_t p = 0; p < P; ++p) {
-            for (int k = 0; k < K; ++k) {
-              if (!valid[p * K + k]) continue;
-              const Bilinear<acc_t>& s = taps[p * K + k];
-              scatter_channels<acc_t, FIXED_C>(gbase, cp + p * KB + int64_t(k) * cb, s, C, all ? C : cb, all);
-            }
-          }
+          at::Tensor gcols = block;
+          at::mm_out(gcols, go.t(), w_blk);  // the column gradients, in the same buffer
+          scatter_block<acc_t, FIXED_C>(grad_src + n * plane * C + c0, cp, taps.data(), valid.data(), P, K, C, cb);
         }
       }
     }
@@ -266,8 +247,9 @@ void epipolar_conv_backward_cpu(const at::Tensor& grad_out, const at::Tensor& sr
   // channel blocks per image: enough items for every thread, as few as possible (each block
   // recomputes the geometry and the bilinear corners)
   const int64_t threads = std::max<int64_t>(1, at::get_num_threads());
-  const int64_t blocks = std::min<int64_t>(C, (threads + N - 1) / N);
-  const int64_t per_block = (C + blocks - 1) / blocks;
+  const int64_t blocks_wanted = std::min<int64_t>(C, (threads + N - 1) / N);
+  const int64_t per_block = (C + blocks_wanted - 1) / blocks_wanted;
+  const int64_t blocks = (C + per_block - 1) / per_block;  // none empty
   AT_DISPATCH_FLOATING_TYPES_AND2(at::kHalf, at::kBFloat16, src.scalar_type(), "epipolar_conv_backward_cpu", [&] {
     using acc_t = at::opmath_type<scalar_t>;
     const at::ScalarType acc = hyp.scalar_type();

@@ -153,7 +153,7 @@ def test_cpu_deform_conv_over_several_pixel_blocks(ext, dtype, tol, threads):
         assert_close_scaled(g_ext[name], g_ref[name], tol, f"grad {name} {dtype}")
 
 
-def test_sampling_layout_is_what_each_backend_reads_without_a_copy(ext, monkeypatch):
+def test_sampling_layout_is_what_each_backend_reads_without_a_copy(ext):
     x = torch.randn(2, 8, 5, 7).contiguous(memory_format=torch.channels_last)
     assert ops.sampling_layout(x, backend="torch") is x  # grid_sample takes either layout
     assert ops.sampling_layout(x, backend="ext") is x  # the CPU kernel reads NHWC as it is

@@ -1,0 +1,164 @@
+"""At what scale can the binary decisions be made? A diagnostic of one synthetic training sample.
+
+    python benchmarks/decision_scale.py [--weights CKPT] [--kind object] [--seed 12345] [--size 160x128]
+                                        [--fit-steps 300] [--json OUT]
+
+For one sample (reference + one source, as stage 2 trains), per iteration ``t`` of T = 8:
+
+- ``step_px``: the median length, on the source image, of the hypothesis step ``|R| / 2^(t+1)``
+  (the move of Eq. 2 at that iteration): the displacement the decision of iteration ``t`` is about;
+- ``one_percent_px`` (once): the median displacement on the source of a 1 % inverse-depth
+  error at the GT, the scale the "under 1 %" share asks the decisions to resolve;
+- ``right`` / ``in_reach``: :func:`ibmvs.eval.decisions.decision_trace` of the network on the sample.
+
+Once for the sample, ``oracle``: where a classical matcher finds the match. For every valid pixel,
+ZNCC (7x7, grey) of the source at the inverse depths putting the sample 0.25 px apart along the
+epipolar line within +-6 px of the GT match; the share of pixels whose best candidate lies within
+0.5 / 1 / 2 px of the GT match. It bounds how far below a pixel the data itself tells the way.
+
+``--fit-steps N``: then trains stage 2 (Sec. 4.1: T = 8, the loss over the iterations, no
+back-propagation across them) on this one sample alone, from the weights, batch 2, lr 1e-4, and
+reports the same trace every 50 steps: how well the network can fit the decisions of each scale
+when the data is not the limit. CPU, float32.
+"""
+from __future__ import annotations
+
+import json
+import time
+
+import click
+import torch
+import torch.nn.functional as F
+
+from ibmvs.data.datasets import synthetic_sample
+from ibmvs.eval.decisions import decision_trace
+from ibmvs.eval.depth import depth_metrics
+from ibmvs.geometry import backproject, pixel_centers, project, transform
+from ibmvs.model import ViewCameras, estimate_depth, load_model
+from ibmvs.train.config import TrainConfig
+from ibmvs.train.loop import Trainer
+from ibmvs.model.checkpoint import DEFAULT_WEIGHTS
+
+T = 8
+
+
+class OneSample(torch.utils.data.Dataset):
+    """The same sample at every index (an 'infinite' dataset, as the synthetic one)."""
+
+    infinite = True
+
+    def __init__(self, sample: dict):
+        self.sample = sample
+
+    def __len__(self) -> int:
+        return 2**40
+
+    def __getitem__(self, index: int) -> dict:
+        return self.sample
+
+    def set_epoch(self, epoch: int) -> None:
+        """No-op."""
+
+
+def source_uv(sample: dict, inv_depth: torch.Tensor) -> torch.Tensor:
+    """``[2, H, W]`` source pixel of every reference pixel at ``inv_depth [H, W]`` (float64)."""
+    H, W = inv_depth.shape
+    K, K_src = sample["ref_K"].double()[None], sample["src_K"].double()
+    R, t = sample["rel_R"].double(), sample["rel_t"].double()
+    uv = pixel_centers(H, W, dtype=torch.float64).reshape(1, -1, 2)
+    X = backproject(uv, 1 / inv_depth.reshape(1, -1), torch.linalg.inv(K))
+    uv_src, _ = project(transform(X, R, t), K_src)
+    return uv_src[0].T.reshape(2, H, W)
+
+
+def zncc_cost(ref: torch.Tensor, warped: torch.Tensor, k: int = 7) -> torch.Tensor:
+    """``1 - ZNCC`` of ``k x k`` windows of two grey images ``[H, W]``."""
+    def box(x):
+        return F.avg_pool2d(x[None, None], k, 1, k // 2, count_include_pad=False)[0, 0]
+    ma, mb = box(ref), box(warped)
+    cov = box(ref * warped) - ma * mb
+    var = (box(ref * ref) - ma**2) * (box(warped * warped) - mb**2)
+    return 1 - cov / var.clamp_min(1e-12).sqrt()
+
+
+def oracle_shares(sample: dict, gt_inv: torch.Tensor, valid: torch.Tensor) -> dict:
+    """Share of valid pixels whose local ZNCC minimum lies within 0.5 / 1 / 2 px of the GT match."""
+    H, W = gt_inv.shape
+    ref = sample["ref_image"].double().mean(0)
+    src = sample["src_images"][0].double().mean(0)[None, None]
+    eps = 1e-4
+    px_per_inv = (source_uv(sample, gt_inv * (1 + eps)) - source_uv(sample, gt_inv)).norm(dim=0) / (gt_inv * eps)
+    offsets = torch.arange(-24, 25, dtype=torch.float64) * 0.25  # px along the epipolar line
+    costs = []
+    for o in offsets:
+        uv = source_uv(sample, (gt_inv + o / px_per_inv.clamp_min(1e-9)).clamp_min(1e-9))
+        grid = torch.stack([uv[0] / W * 2 - 1, uv[1] / H * 2 - 1], -1)[None]
+        warped = F.grid_sample(src, grid, align_corners=False, padding_mode="border")[0, 0]
+        costs.append(zncc_cost(ref, warped))
+    best = offsets[torch.stack(costs).argmin(0)][valid].abs()
+    return {f"within_{d}px": round(float((best <= d).double().mean()), 4) for d in (0.5, 1, 2)}
+
+
+def trace(model, sample: dict) -> dict:
+    """Depth accuracy and the per-iteration decisions of ``model`` on ``sample`` (S = 1, T = 8)."""
+    was_training = model.training
+    model.eval()
+    s = sample
+    cams = ViewCameras(s["ref_K"][None], s["src_K"][None], s["rel_R"][None], s["rel_t"][None])
+    with torch.no_grad():
+        out = estimate_depth(model, s["ref_image"][None], s["src_images"][None], cams, s["depth_min"][None],
+                             s["depth_max"][None], T, return_history=True)
+    gt = s["ref_depth"]
+    rows = decision_trace(out.history, gt, float(s["depth_min"]), float(s["depth_max"]), model.cfg.fusion)
+    m = depth_metrics(out.depth[0, 0].numpy(), gt.numpy())
+    model.train(was_training)
+    return {"under_1": round(m["under"]["1%"], 4), "under_5": round(m["under"]["5%"], 4), "abs_rel": round(m["abs_rel"], 4),
+            "right": [round(r["fused_correct"], 3) for r in rows], "in_reach": [round(r["in_reach"], 3) for r in rows]}
+
+
+@click.command()
+@click.option("--weights", default=None, help="Checkpoint (default: the shipped weights).")
+@click.option("--kind", type=click.Choice(["object", "room"]), default="object", show_default=True)
+@click.option("--seed", type=int, default=12345, show_default=True, help="Scene seed (not a training seed).")
+@click.option("--size", default="160x128", show_default=True, help="WIDTHxHEIGHT (multiples of 16).")
+@click.option("--fit-steps", type=int, default=0, show_default=True, help="Stage-2 steps on this one sample.")
+@click.option("--run-dir", default="/tmp/ibmvs_decision_scale", show_default=True, help="Run folder of the fit.")
+@click.option("--json", "json_out", default=None, help="Also write the result here.")
+def main(weights, kind, seed, size, fit_steps, run_dir, json_out):
+    width, height = (int(x) for x in size.lower().split("x"))
+    weights = weights or str(DEFAULT_WEIGHTS)
+    sample = synthetic_sample(kind, seed, 1, width, height)
+    gt = sample["ref_depth"].double()
+    valid = gt > 0
+    gt_inv = torch.where(valid, 1 / gt.clamp_min(1e-12), torch.ones_like(gt))
+    lo, hi = float(sample["depth_min"]), float(sample["depth_max"])
+    length = (source_uv(sample, torch.full_like(gt, 1 / lo)) - source_uv(sample, torch.full_like(gt, 1 / hi))).norm(dim=0)
+    full = float(length[valid].median())
+    one = (source_uv(sample, gt_inv * 1.01) - source_uv(sample, gt_inv)).norm(dim=0)
+    result = {"setting": f"{kind} seed {seed}, {width}x{height}, one source, T={T}, CPU float32",
+              "weights": weights, "depth_range": [lo, hi], "range_px_median": round(full, 2),
+              "one_percent_px": round(float(one[valid].median()), 3),
+              "step_px": [round(full / 2 ** (t + 1), 3) for t in range(T)],
+              "oracle_zncc": oracle_shares(sample, gt_inv, valid)}
+    click.echo(json.dumps({k: result[k] for k in ("setting", "range_px_median", "one_percent_px", "step_px", "oracle_zncc")}))
+    model = load_model(weights)
+    result["network"] = trace(model, sample)
+    click.echo("network " + json.dumps(result["network"]))
+    if fit_steps > 0:
+        cfg = TrainConfig.for_stage(2, device="cpu", width=width, height=height, batch_size=2, lr=1e-4,
+                                    max_steps=fit_steps, init=weights, val_scenes=0, log_every=10,
+                                    checkpoint_every=10**6, grad_clip=1.0, lr_schedule="constant")
+        trainer = Trainer(cfg, run_dir, progress=False, dataset=OneSample(sample), log=lambda msg: None)
+        result["fit"], t0 = [], time.monotonic()
+        while trainer.step < fit_steps:
+            trainer.run(stop_at=min(fit_steps, trainer.step + 50))
+            row = {"step": trainer.step, "seconds": round(time.monotonic() - t0), **trace(trainer.model, sample)}
+            result["fit"].append(row)
+            click.echo("fit " + json.dumps(row))
+    if json_out:
+        with open(json_out, "w") as f:
+            json.dump(result, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,63 @@
+"""benchmarks/decision_scale.py: its projection, ZNCC and matching oracle on analytic cases."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+import torch
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "decision_scale.py"
+F, CX, CY, H, W = 40.0, 24.0, 16.0, 32, 48
+
+
+@pytest.fixture(scope="module")
+def script():
+    spec = importlib.util.spec_from_file_location("decision_scale", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def stereo_sample(ref_image: torch.Tensor, src_image: torch.Tensor, tx: float) -> dict:
+    """A rectified pair: same K, no rotation, the source moved so that ``X_src = X_ref + (tx, 0, 0)``."""
+    K = torch.tensor([[F, 0, CX], [0, F, CY], [0, 0, 1]], dtype=torch.float64)
+    return {"ref_image": ref_image, "src_images": src_image[None], "ref_K": K, "src_K": K[None],
+            "rel_R": torch.eye(3)[None], "rel_t": torch.tensor([[tx, 0.0, 0.0]], dtype=torch.float64)}
+
+
+def test_source_uv_is_the_rectified_disparity(script):
+    inv = 0.2 + torch.rand(H, W, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    sample = stereo_sample(torch.zeros(3, H, W), torch.zeros(3, H, W), 0.3)
+    uv = script.source_uv(sample, inv)
+    u = torch.arange(W, dtype=torch.float64) + 0.5
+    v = torch.arange(H, dtype=torch.float64) + 0.5
+    torch.testing.assert_close(uv[0], u[None, :] + F * 0.3 * inv, rtol=0, atol=1e-9)  # u + f tx / z
+    torch.testing.assert_close(uv[1], v[:, None].expand(H, W), rtol=0, atol=1e-9)
+
+
+def test_zncc_cost_ignores_gain_and_offset(script):
+    g = torch.Generator().manual_seed(1)
+    a = torch.rand(H, W, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(script.zncc_cost(a, 0.5 * a + 0.2), torch.zeros(H, W, dtype=torch.float64), atol=1e-6, rtol=0)
+    unrelated = script.zncc_cost(a, torch.rand(H, W, generator=g, dtype=torch.float64))
+    assert 0.7 < float(unrelated.mean()) < 1.3  # no correlation on average
+
+
+@pytest.mark.parametrize("wrong_by", [0.0, 3.0])
+def test_oracle_finds_the_match_of_a_shifted_texture(script, wrong_by):
+    # A fronto-parallel plane at z = 2 seen with tx = 0.1: disparity f tx / z = 2 px, so the source is the
+    # reference shifted right by 2 px. With the true depth the oracle finds every interior match at 0;
+    # told a depth 3 px off, its search (+-6 px) finds the match 3 px away, outside the 2-px share.
+    g = torch.Generator().manual_seed(2)
+    ref = torch.rand(1, H, W, generator=g).expand(3, H, W)
+    src = torch.roll(ref, shifts=2, dims=2)
+    sample = stereo_sample(ref, src, 0.1)
+    valid = torch.zeros(H, W, dtype=torch.bool)
+    valid[4:-4, 10:-10] = True  # away from the wrapped columns and the borders of the 7x7 windows
+    inv = torch.full((H, W), 0.5 + wrong_by / (F * 0.1), dtype=torch.float64)
+    shares = script.oracle_shares(sample, inv, valid)
+    if wrong_by == 0:
+        assert shares == {"within_0.5px": 1.0, "within_1px": 1.0, "within_2px": 1.0}
+    else:
+        assert shares["within_2px"] < 0.05

@@ -35,7 +35,8 @@ export PYTHONPATH=$PWD:/tmp/site
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv,noheader | tee "$LOG/gpu.txt"
 python3 -c "import torch,sys;print('torch',torch.__version__,'cuda',torch.version.cuda,'py',sys.version.split()[0])" | tee -a "$LOG/gpu.txt"
 CARD=$(nvidia-smi --query-gpu=name --format=csv,noheader | head -n1 | grep -oE 'H100|H200|A100|L40S' | tr A-Z a-z || true); CARD=${CARD:-gpu}
-pack() { tar -cf "$OUT/logs.tar" -C "$LOG" .; }
+# (atomic: the background checks pack too, and a run cut off by its time limit keeps the last whole tar)
+pack() { tar -cf "$OUT/.logs_$BASHPID.tar" -C "$LOG" . && mv -f "$OUT/.logs_$BASHPID.tar" "$OUT/logs.tar"; }
 has() { [[ $JOBS == *" $1 "* ]]; }
 T0=$(date +%s)
 stamp() { echo "[$(( $(date +%s) - T0 )) s] $*" | tee -a "$LOG/timeline.txt"; }
@@ -46,8 +47,9 @@ if has checks; then
     IBMVS_BACKEND=ext python3 -c "from ibmvs.ops import _ext; print('ext available:', _ext.available(True), _ext.build_info() if hasattr(_ext, 'build_info') else '')" > "$LOG/ext_build.log" 2>&1
     stamp "checks: ext tests"
     timeout 200 python3 -m pytest -q -rs -m gpu --continue-on-collection-errors tests/ 2>&1 | tail -n 80 > "$LOG/ext_tests.log"
+    pack
     if [ "${NCCL_CHECK:-1}" = 1 ]; then stamp "checks: nccl"; timeout 150 bash benchmarks/nccl_check.sh > "$LOG/nccl.log" 2>&1; fi
-    stamp "checks: done" ) &
+    stamp "checks: done"; pack ) &
   BG=$!
 fi
 

@@ -3,23 +3,24 @@
     python benchmarks/decision_scale.py [--weights CKPT] [--kind object] [--seed 12345] [--size 160x128]
                                         [--fit-steps 300] [--json OUT]
 
-For one sample (reference + one source, as stage 2 trains), per iteration ``t`` of T = 8:
+For one sample (reference + one source, as stage 2 trains):
 
-- ``step_px``: the median length, on the source image, of the hypothesis step ``|R| / 2^(t+1)``
-  (the move of Eq. 2 at that iteration): the displacement the decision of iteration ``t`` is about;
-- ``one_percent_px`` (once): the median displacement on the source of a 1 % inverse-depth
-  error at the GT, the scale the "under 1 %" share asks the decisions to resolve;
-- ``right`` / ``in_reach``: :func:`ibmvs.eval.decisions.decision_trace` of the network on the sample.
-
-Once for the sample, ``oracle``: where a classical matcher finds the match. For every valid pixel,
-ZNCC (7x7, grey) of the source at the inverse depths putting the sample 0.25 px apart along the
-epipolar line within +-6 px of the GT match; the share of pixels whose best candidate lies within
-0.5 / 1 / 2 px of the GT match. It bounds how far below a pixel the data itself tells the way.
+- ``step_px``, per iteration ``t`` of T = 8: the median length, on the source image, of the
+  hypothesis step ``|R| / 2^(t+1)`` (the move of Eq. 2): the displacement the decision of
+  iteration ``t`` is about;
+- ``one_percent_px``: the median displacement on the source of a 1 % inverse-depth error at the
+  GT, the scale the "under 1 %" share asks the decisions to resolve;
+- ``oracle_zncc``: where a classical matcher finds the match. For every valid pixel, the 7x7 grey
+  ZNCC of reference and source at 49 candidates 0.25 px apart along the epipolar line, within
+  +-6 px of the GT match; the share of pixels whose best candidate lies within 0.5 / 1 / 2 px of
+  the GT match, a measure of how much the images themselves say at that scale;
+- ``network``: depth accuracy and, per iteration, :func:`ibmvs.eval.decisions.decision_trace`
+  (``right``, ``in_reach``) of the network on the sample.
 
 ``--fit-steps N``: then trains stage 2 (Sec. 4.1: T = 8, the loss over the iterations, no
 back-propagation across them) on this one sample alone, from the weights, batch 2, lr 1e-4, and
-reports the same trace every 50 steps: how well the network can fit the decisions of each scale
-when the data is not the limit. CPU, float32.
+reports ``network`` again every 50 steps: which decisions the network can fit when nothing has
+to generalise. CPU, float32.
 """
 from __future__ import annotations
 
@@ -35,9 +36,9 @@ from ibmvs.eval.decisions import decision_trace
 from ibmvs.eval.depth import depth_metrics
 from ibmvs.geometry import backproject, pixel_centers, project, transform
 from ibmvs.model import ViewCameras, estimate_depth, load_model
+from ibmvs.model.checkpoint import DEFAULT_WEIGHTS
 from ibmvs.train.config import TrainConfig
 from ibmvs.train.loop import Trainer
-from ibmvs.model.checkpoint import DEFAULT_WEIGHTS
 
 T = 8
 

@@ -11,9 +11,10 @@ For one sample (reference + one source, as stage 2 trains):
 - ``one_percent_px``: the median displacement on the source of a 1 % inverse-depth error at the
   GT, the scale the "under 1 %" share asks the decisions to resolve;
 - ``oracle_zncc``: where a classical matcher finds the match. For every valid pixel, the 7x7 grey
-  ZNCC of reference and source at 49 candidates 0.25 px apart along the epipolar line, within
-  +-6 px of the GT match; the share of pixels whose best candidate lies within 0.5 / 1 / 2 px of
-  the GT match, a measure of how much the images themselves say at that scale;
+  NCC (:func:`ibmvs.baselines.windowed_ncc`, eps 1e-12: its default 1e-6 outweighs the variances
+  of these low-contrast windows) of reference and source at 49 candidates 0.25 px apart along the
+  epipolar line, within +-6 px of the GT match; the share of pixels whose best candidate lies
+  within 0.5 / 1 / 2 px of the GT match, a measure of how much the images themselves say;
 - ``network``: depth accuracy and, per iteration, :func:`ibmvs.eval.decisions.decision_trace`
   (``right``, ``in_reach``) of the network on the sample.
 
@@ -31,10 +32,11 @@ import click
 import torch
 import torch.nn.functional as F
 
+from ibmvs.baselines.plane_sweep import to_grey, windowed_ncc
 from ibmvs.data.datasets import synthetic_sample
 from ibmvs.eval.decisions import decision_trace
 from ibmvs.eval.depth import depth_metrics
-from ibmvs.geometry import backproject, pixel_centers, project, transform
+from ibmvs.geometry import epipolar_sample_points, to_grid_coords
 from ibmvs.model import ViewCameras, estimate_depth, load_model
 from ibmvs.model.checkpoint import DEFAULT_WEIGHTS
 from ibmvs.train.config import TrainConfig
@@ -61,42 +63,25 @@ class OneSample(torch.utils.data.Dataset):
         """No-op."""
 
 
-def source_uv(sample: dict, inv_depth: torch.Tensor) -> torch.Tensor:
-    """``[2, H, W]`` source pixel of every reference pixel at ``inv_depth [H, W]`` (float64)."""
-    H, W = inv_depth.shape
-    K, K_src = sample["ref_K"].double()[None], sample["src_K"].double()
-    R, t = sample["rel_R"].double(), sample["rel_t"].double()
-    uv = pixel_centers(H, W, dtype=torch.float64).reshape(1, -1, 2)
-    X = backproject(uv, 1 / inv_depth.reshape(1, -1), torch.linalg.inv(K))
-    uv_src, _ = project(transform(X, R, t), K_src)
-    return uv_src[0].T.reshape(2, H, W)
-
-
-def zncc_cost(ref: torch.Tensor, warped: torch.Tensor, k: int = 7) -> torch.Tensor:
-    """``1 - ZNCC`` of ``k x k`` windows of two grey images ``[H, W]``."""
-    def box(x):
-        return F.avg_pool2d(x[None, None], k, 1, k // 2, count_include_pad=False)[0, 0]
-    ma, mb = box(ref), box(warped)
-    cov = box(ref * warped) - ma * mb
-    var = (box(ref * ref) - ma**2) * (box(warped * warped) - mb**2)
-    return 1 - cov / var.clamp_min(1e-12).sqrt()
+def source_points(sample: dict, inv_depth: torch.Tensor, offsets=(0.0,)) -> torch.Tensor:
+    """``[H, W, K, 2]`` source pixels of the reference pixels at ``inv_depth [H, W]``, each moved
+    by ``offsets`` px along its epipolar line (towards increasing depth), float64."""
+    K_inv = torch.linalg.inv(sample["ref_K"].double())[None]
+    src_cam = [sample[k].double() for k in ("src_K", "rel_R", "rel_t")]
+    points, _ = epipolar_sample_points(inv_depth.double()[None, None], K_inv, *src_cam, offsets=offsets)
+    return points[0]
 
 
 def oracle_shares(sample: dict, gt_inv: torch.Tensor, valid: torch.Tensor) -> dict:
-    """Share of valid pixels whose local ZNCC minimum lies within 0.5 / 1 / 2 px of the GT match."""
-    H, W = gt_inv.shape
-    ref = sample["ref_image"].double().mean(0)
-    src = sample["src_images"][0].double().mean(0)[None, None]
-    eps = 1e-4
-    px_per_inv = (source_uv(sample, gt_inv * (1 + eps)) - source_uv(sample, gt_inv)).norm(dim=0) / (gt_inv * eps)
-    offsets = torch.arange(-24, 25, dtype=torch.float64) * 0.25  # px along the epipolar line
-    costs = []
-    for o in offsets:
-        uv = source_uv(sample, (gt_inv + o / px_per_inv.clamp_min(1e-9)).clamp_min(1e-9))
-        grid = torch.stack([uv[0] / W * 2 - 1, uv[1] / H * 2 - 1], -1)[None]
-        warped = F.grid_sample(src, grid, align_corners=False, padding_mode="border")[0, 0]
-        costs.append(zncc_cost(ref, warped))
-    best = offsets[torch.stack(costs).argmin(0)][valid].abs()
+    """Share of valid pixels whose best 7x7 NCC along the epipolar line (+-6 px around the GT match,
+    0.25 px apart) lies within 0.5 / 1 / 2 px of the GT match."""
+    offsets = tuple(0.25 * k for k in range(-24, 25))
+    ref = to_grey(sample["ref_image"])[None]  # [1, 1, H, W]
+    src = to_grey(sample["src_images"][0])[None]  # [1, 1, Hs, Ws]
+    grid = to_grid_coords(source_points(sample, gt_inv, offsets), *src.shape[-2:]).permute(2, 0, 1, 3)
+    warped = F.grid_sample(src.expand(len(offsets), -1, -1, -1), grid.float(), padding_mode="border",
+                           align_corners=False)  # [K, 1, H, W]
+    best = torch.tensor(offsets)[windowed_ncc(ref, warped, 7, eps=1e-12)[:, 0].argmax(0)][valid].abs()
     return {f"within_{d}px": round(float((best <= d).double().mean()), 4) for d in (0.5, 1, 2)}
 
 
@@ -133,12 +118,14 @@ def main(weights, kind, seed, size, fit_steps, run_dir, json_out):
     valid = gt > 0
     gt_inv = torch.where(valid, 1 / gt.clamp_min(1e-12), torch.ones_like(gt))
     lo, hi = float(sample["depth_min"]), float(sample["depth_max"])
-    length = (source_uv(sample, torch.full_like(gt, 1 / lo)) - source_uv(sample, torch.full_like(gt, 1 / hi))).norm(dim=0)
-    full = float(length[valid].median())
-    one = (source_uv(sample, gt_inv * 1.01) - source_uv(sample, gt_inv)).norm(dim=0)
+
+    def shift_px(inv_a, inv_b):  # median distance on the source between the projections at two inverse depths
+        return float((source_points(sample, inv_a) - source_points(sample, inv_b)).norm(dim=-1)[..., 0][valid].median())
+
+    full = shift_px(torch.full_like(gt, 1 / lo), torch.full_like(gt, 1 / hi))
     result = {"setting": f"{kind} seed {seed}, {width}x{height}, one source, T={T}, CPU float32",
               "weights": weights, "depth_range": [lo, hi], "range_px_median": round(full, 2),
-              "one_percent_px": round(float(one[valid].median()), 3),
+              "one_percent_px": round(shift_px(gt_inv * 1.01, gt_inv), 3),
               "step_px": [round(full / 2 ** (t + 1), 3) for t in range(T)],
               "oracle_zncc": oracle_shares(sample, gt_inv, valid)}
     click.echo(json.dumps({k: result[k] for k in ("setting", "range_px_median", "one_percent_px", "step_px", "oracle_zncc")}))

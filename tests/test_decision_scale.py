@@ -1,4 +1,4 @@
-"""benchmarks/decision_scale.py: its projection, ZNCC and matching oracle on analytic cases."""
+"""benchmarks/decision_scale.py: its source projection and matching oracle on analytic cases."""
 from __future__ import annotations
 
 import importlib.util
@@ -26,22 +26,17 @@ def stereo_sample(ref_image: torch.Tensor, src_image: torch.Tensor, tx: float) -
             "rel_R": torch.eye(3)[None], "rel_t": torch.tensor([[tx, 0.0, 0.0]], dtype=torch.float64)}
 
 
-def test_source_uv_is_the_rectified_disparity(script):
+def test_source_points_are_the_rectified_disparity(script):
     inv = 0.2 + torch.rand(H, W, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     sample = stereo_sample(torch.zeros(3, H, W), torch.zeros(3, H, W), 0.3)
-    uv = script.source_uv(sample, inv)
+    points = script.source_points(sample, inv, offsets=(0.0, 1.5))  # [H, W, 2, 2]
     u = torch.arange(W, dtype=torch.float64) + 0.5
     v = torch.arange(H, dtype=torch.float64) + 0.5
-    torch.testing.assert_close(uv[0], u[None, :] + F * 0.3 * inv, rtol=0, atol=1e-9)  # u + f tx / z
-    torch.testing.assert_close(uv[1], v[:, None].expand(H, W), rtol=0, atol=1e-9)
-
-
-def test_zncc_cost_ignores_gain_and_offset(script):
-    g = torch.Generator().manual_seed(1)
-    a = torch.rand(H, W, generator=g, dtype=torch.float64)
-    torch.testing.assert_close(script.zncc_cost(a, 0.5 * a + 0.2), torch.zeros(H, W, dtype=torch.float64), atol=1e-6, rtol=0)
-    unrelated = script.zncc_cost(a, torch.rand(H, W, generator=g, dtype=torch.float64))
-    assert 0.7 < float(unrelated.mean()) < 1.3  # no correlation on average
+    disparity = F * 0.3 * inv  # u_src = u + f tx / z
+    torch.testing.assert_close(points[..., 0, 0], u[None, :] + disparity, rtol=0, atol=1e-9)
+    torch.testing.assert_close(points[..., 0, 1], v[:, None].expand(H, W), rtol=0, atol=1e-9)
+    # 1.5 px along the line towards increasing depth: the disparity shrinks
+    torch.testing.assert_close(points[..., 1, 0], u[None, :] + disparity - 1.5, rtol=0, atol=1e-9)
 
 
 @pytest.mark.parametrize("wrong_by", [0.0, 3.0])

@@ -11,10 +11,9 @@ For one sample (reference + one source, as stage 2 trains):
 - ``one_percent_px``: the median displacement on the source of a 1 % inverse-depth error at the
   GT, the scale the "under 1 %" share asks the decisions to resolve;
 - ``oracle_zncc``: where a classical matcher finds the match. For every valid pixel, the 7x7 grey
-  NCC (:func:`ibmvs.baselines.windowed_ncc`, eps 1e-12: its default 1e-6 outweighs the variances
-  of these low-contrast windows) of reference and source at 49 candidates 0.25 px apart along the
-  epipolar line, within +-6 px of the GT match; the share of pixels whose best candidate lies
-  within 0.5 / 1 / 2 px of the GT match, a measure of how much the images themselves say;
+  NCC (:func:`ibmvs.baselines.windowed_ncc`) of reference and source at 49 candidates 0.25 px
+  apart along the epipolar line, within +-6 px of the GT match; the share of pixels whose best
+  candidate lies within 0.5 / 1 / 2 px of the GT match, a measure of how much the images say;
 - ``network``: depth accuracy and, per iteration, :func:`ibmvs.eval.decisions.decision_trace`
   (``right``, ``in_reach``) of the network on the sample.
 
@@ -81,7 +80,7 @@ def oracle_shares(sample: dict, gt_inv: torch.Tensor, valid: torch.Tensor) -> di
     grid = to_grid_coords(source_points(sample, gt_inv, offsets), *src.shape[-2:]).permute(2, 0, 1, 3)
     warped = F.grid_sample(src.expand(len(offsets), -1, -1, -1), grid.float(), padding_mode="border",
                            align_corners=False)  # [K, 1, H, W]
-    best = torch.tensor(offsets)[windowed_ncc(ref, warped, 7, eps=1e-12)[:, 0].argmax(0)][valid].abs()
+    best = torch.tensor(offsets)[windowed_ncc(ref, warped, 7)[:, 0].argmax(0)][valid].abs()
     return {f"within_{d}px": round(float((best <= d).double().mean()), 4) for d in (0.5, 1, 2)}
 
 

@@ -46,7 +46,7 @@ def _box_mean(x: torch.Tensor, window: int) -> torch.Tensor:
     return F.avg_pool2d(F.pad(x, (r, r, r, r), mode="reflect"), window, stride=1)
 
 
-def windowed_ncc(a: torch.Tensor, b: torch.Tensor, window: int = 7, eps: float = 1e-6) -> torch.Tensor:
+def windowed_ncc(a: torch.Tensor, b: torch.Tensor, window: int = 7, eps: float = 1e-12) -> torch.Tensor:
     """Normalised cross-correlation of ``window x window`` patches around every pixel.
 
     ``ncc = cov(a, b) / sqrt(var(a) var(b) + eps)`` with box-filtered moments and reflect padding
@@ -57,7 +57,10 @@ def windowed_ncc(a: torch.Tensor, b: torch.Tensor, window: int = 7, eps: float =
         a: ``[N, 1, H, W]``.
         b: ``[N, 1, H, W]`` (or broadcastable to ``a``'s batch).
         window: odd patch size.
-        eps: regulariser of the denominator (textureless patches score near 0).
+        eps: regulariser of the denominator (textureless patches score near 0). It must stay
+            far below the product of the variances: for images in [0, 1], low-contrast 7x7
+            windows have variances of 1e-4 and less (products of 1e-8), which a larger eps
+            would turn into a plain covariance.
     Returns:
         ``[N, 1, H, W]`` in ``[-1, 1]``.
     """

@@ -7,10 +7,10 @@
 // buffers); nothing else of the kernels changes.
 //
 // Execution: the blocks of a launch run one after another; the threads of a block run at once,
-// one std::thread each, so that __syncthreads and the warp operations (__shfl_xor_sync,
-// __any_sync: a barrier per warp of 32 lanes) behave as on the device. Exited threads leave the
-// barriers, as on the device. What it checks besides the results (an error fails the launch with
-// a one-line message):
+// one std::thread each (from a pool kept for the process), so that __syncthreads and the warp
+// operations (__shfl_xor_sync, __any_sync: a barrier per warp of 32 lanes) behave as on the
+// device. Exited threads leave the barriers, as on the device. What it checks besides the results
+// (an error fails the launch with a one-line message):
 // - shared memory starts filled with 0xff bytes (NaN for floats): a read before a write shows;
 // - dynamic shared memory above 48 KiB needs cudaFuncSetAttribute first, and at most the
 //   device's opt-in limit (an H100's 227 KiB), as the runtime demands;
@@ -36,6 +36,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <functional>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -215,6 +216,59 @@ inline bool same_op(const Warp::Slot& other, const char* op) {
   return false;
 }
 
+//! The host threads that play the CUDA threads of a block: started when first needed and kept for
+//! the life of the process, since starting and joining one thread per CUDA thread and block was
+//! most of the emulation's run time (more so under AddressSanitizer).
+class ThreadPool {
+ public:
+  //! Runs job(t) for t in [0, n) on n threads at once and returns when every call has returned;
+  //! a call that has not returned after kDeadline (a barrier deadlock) aborts the process.
+  void run(int n, const std::function<void(int)>& job) {
+    std::lock_guard<std::mutex> one_at_a_time(launch_lock_);
+    std::unique_lock<std::mutex> g(lock_);
+    while (workers_ < n) {
+      std::thread([this, t = workers_] { loop(t); }).detach();
+      ++workers_;
+    }
+    job_ = &job;
+    active_ = n;
+    done_ = 0;
+    ++generation_;
+    start_cv_.notify_all();
+    if (!done_cv_.wait_for(g, kDeadline, [&] { return done_ == active_; })) {
+      std::fprintf(stderr, "cuda_emulation: a block did not finish in %lld s (barrier deadlock?)\n",
+                   static_cast<long long>(kDeadline.count()));
+      std::abort();
+    }
+    job_ = nullptr;
+  }
+
+ private:
+  void loop(int t) {
+    for (int64_t seen = 0;;) {
+      std::unique_lock<std::mutex> g(lock_);
+      start_cv_.wait(g, [&] { return generation_ != seen && t < active_; });
+      seen = generation_;
+      const std::function<void(int)>& job = *job_;
+      g.unlock();
+      job(t);
+      g.lock();
+      if (++done_ == active_) done_cv_.notify_one();
+    }
+  }
+
+  std::mutex launch_lock_, lock_;  // lock_ guards the fields below
+  std::condition_variable start_cv_, done_cv_;
+  const std::function<void(int)>* job_ = nullptr;
+  int workers_ = 0, active_ = 0, done_ = 0;
+  int64_t generation_ = 0;
+};
+
+inline ThreadPool& thread_pool() {
+  static ThreadPool* pool = new ThreadPool;  // never destroyed: its threads wait until the process ends
+  return *pool;
+}
+
 //! Runs `body` as the threads of `block` in every block of `grid`.
 template <typename Body>
 void run_grid(dim3 grid, dim3 block, size_t dynamic_bytes, const Body& body) {
@@ -225,43 +279,24 @@ void run_grid(dim3 grid, dim3 block, size_t dynamic_bytes, const Body& body) {
     for (unsigned by = 0; by < grid.y; ++by) {
       for (unsigned bx = 0; bx < grid.x; ++bx) {
         Block b(threads, dynamic_bytes);
-        std::mutex done_lock;
-        std::condition_variable done_cv;
-        int done = 0;
-        std::vector<std::thread> pool;
-        pool.reserve(threads);
-        for (int t = 0; t < threads; ++t) {
-          pool.emplace_back([&, t] {
-            threadIdx = uint3{unsigned(t) % block.x, (unsigned(t) / block.x) % block.y, unsigned(t) / (block.x * block.y)};
-            blockIdx = uint3{bx, by, bz};
-            blockDim = block;
-            gridDim = grid;
-            t_state = ThreadState{&b, b.warps[t / kWarp].get(), t % kWarp, 0, 0};
-            try {
-              body();
-            } catch (const std::exception& e) {
-              b.fail(std::string("exception in a kernel thread: ") + e.what());
-            }
-            b.vector_loads += t_state.vector_loads;
-            for (size_t seen = b.packed_bytes; seen < t_state.packed_bytes && !b.packed_bytes.compare_exchange_weak(seen, t_state.packed_bytes);) {
-            }
-            t_state.warp->sync.arrive_and_drop();  // an exited thread no longer holds back barriers
-            b.sync.arrive_and_drop();
-            t_state = ThreadState{};
-            std::lock_guard<std::mutex> g(done_lock);
-            ++done;
-            done_cv.notify_one();
-          });
-        }
-        {
-          std::unique_lock<std::mutex> g(done_lock);
-          if (!done_cv.wait_for(g, kDeadline, [&] { return done == threads; })) {
-            std::fprintf(stderr, "cuda_emulation: a block did not finish in %lld s (barrier deadlock?)\n",
-                         static_cast<long long>(kDeadline.count()));
-            std::abort();
+        thread_pool().run(threads, [&](int t) {
+          threadIdx = uint3{unsigned(t) % block.x, (unsigned(t) / block.x) % block.y, unsigned(t) / (block.x * block.y)};
+          blockIdx = uint3{bx, by, bz};
+          blockDim = block;
+          gridDim = grid;
+          t_state = ThreadState{&b, b.warps[t / kWarp].get(), t % kWarp, 0, 0};
+          try {
+            body();
+          } catch (const std::exception& e) {
+            b.fail(std::string("exception in a kernel thread: ") + e.what());
           }
-        }
-        for (auto& th : pool) th.join();
+          b.vector_loads += t_state.vector_loads;
+          for (size_t seen = b.packed_bytes; seen < t_state.packed_bytes && !b.packed_bytes.compare_exchange_weak(seen, t_state.packed_bytes);) {
+          }
+          t_state.warp->sync.arrive_and_drop();  // an exited thread no longer holds back barriers
+          b.sync.arrive_and_drop();
+          t_state = ThreadState{};
+        });
         TORCH_CHECK(b.error.empty(), "emulated CUDA launch (block ", bx, ",", by, ",", bz, "): ", b.error);
         vector_loads += b.vector_loads;
         packed_bytes = std::max<size_t>(packed_bytes, b.packed_bytes);

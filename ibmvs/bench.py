@@ -23,7 +23,9 @@ What is measured (see :func:`run_bench`):
   model the number of calls, the CPU time and (CUDA) the summed duration of the kernels launched
   inside it. ``dnet{l}`` ranges include ``sampling`` (the epipolar deformable convolution).
 * **Fusion**: :func:`ibmvs.fusion.fuse_point_cloud` over the timed views' depth maps, each
-  view's neighbours being the other timed views (its selected sources first).
+  view's neighbours being the other timed views (its selected sources first); the defaults of
+  :class:`~ibmvs.fusion.FusionConfig`, except that the number of agreeing views required is at
+  most the number of other timed views (:func:`bench_fusion_config`).
 * **Accuracy**: :func:`ibmvs.eval.depth.depth_metrics` of the timed views against the scene's
   GT, pooled over all their valid pixels, so that a fast but wrong configuration cannot hide.
 
@@ -445,6 +447,16 @@ def pooled_depth_accuracy(preds: list[np.ndarray], gts: list[np.ndarray], thresh
     }
 
 
+def bench_fusion_config(num_views: int) -> FusionConfig:
+    """The fusion the benchmark times over ``num_views`` depth maps: the defaults, with the number of
+    agreeing views required capped at the ``num_views - 1`` other views (with the default 3 and
+    fewer than 4 timed views no pixel could be kept, and the time would be of an empty fusion)."""
+    from ibmvs.fusion import FusionConfig
+
+    default = FusionConfig()
+    return dataclasses.replace(default, min_consistent_views=max(1, min(default.min_consistent_views, num_views - 1)))
+
+
 def _fusion_neighbours(refs: list[int], sources: list[list[int]], num_src: int) -> list[list[int]]:
     """Per timed view (index into ``refs``): the other timed views, its own sources first."""
     out = []
@@ -567,10 +579,14 @@ class _ViewRunner:
         d = torch.from_numpy(np.stack(depths)).to(dev)
         Ks, Rs, ts = (x[idx].to(dev) for x in (sc.K, sc.R, sc.t))
         nb = _fusion_neighbours(refs, sc.sources, self.cfg.sources)
+        cfg = bench_fusion_config(len(refs))
         with _ViewTimer(dev) as tm:
-            cloud = fuse_point_cloud(d, Ks, Rs, ts, sc.images[idx].to(dev), nb, FusionConfig())
-        return {"ms": tm.wall_ms, "views": len(refs), "points": len(cloud), "neighbours": nb,
-                "config": "FusionConfig() defaults"}
+            cloud = fuse_point_cloud(d, Ks, Rs, ts, sc.images[idx].to(dev), nb, cfg)
+        note = "FusionConfig() defaults"
+        if cfg.min_consistent_views != FusionConfig().min_consistent_views:
+            note += (f", but min_consistent_views {cfg.min_consistent_views} (the default "
+                     f"{FusionConfig().min_consistent_views} needs at least {FusionConfig().min_consistent_views + 1} timed views)")
+        return {"ms": tm.wall_ms, "views": len(refs), "points": len(cloud), "neighbours": nb, "config": note}
 
 
 def run_bench_detailed(cfg: BenchConfig, scene: BenchScene | None = None, model: IBMVS | None = None,

@@ -11,8 +11,8 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from ibmvs.bench import (STAGES, BenchConfig, _view_schedule, count_view_work, load_bench_model, parse_resolution,
-                         pooled_depth_accuracy, prepare_scene, run_bench_detailed, view_floor)
+from ibmvs.bench import (STAGES, BenchConfig, _view_schedule, bench_fusion_config, count_view_work, load_bench_model,
+                         parse_resolution, pooled_depth_accuracy, prepare_scene, run_bench_detailed, view_floor)
 from ibmvs.errors import InputError
 from ibmvs.eval.depth import depth_metrics
 from ibmvs.geometry import relative_pose
@@ -90,6 +90,27 @@ def test_pooled_accuracy_constructed_case():
     assert acc["completeness"] == pytest.approx(7 / 8)
 
 
+def test_fusion_of_two_timed_views_keeps_the_consistent_pixels(tiny):
+    """The timed fusion is not an empty one: with two timed views the default S_g = 3 could keep no
+    pixel, so the benchmark asks for one agreeing view; on the GT depth maps it keeps the pixels
+    both views see."""
+    from ibmvs.bench import _ViewRunner
+    from ibmvs.fusion import FusionConfig, fuse_point_cloud
+
+    cfg, scene, run = tiny
+    assert run.report["fusion"]["views"] == 2 and bench_fusion_config(2).min_consistent_views == 1
+    assert bench_fusion_config(8) == FusionConfig()
+    model, _, _ = load_bench_model(None, torch.device("cpu"), cfg.seed)
+    on_gt = _ViewRunner(cfg, scene, model, torch.device("cpu")).fusion(run.refs, run.gts)
+    valid = sum(int((g > 0).sum()) for g in run.gts)
+    assert 0.3 * valid < on_gt["points"] <= valid
+    idx = torch.tensor(run.refs)
+    gts = torch.from_numpy(np.stack(run.gts))
+    args = (gts, scene.K[idx], scene.R[idx], scene.t[idx], scene.images[idx], on_gt["neighbours"])
+    assert len(fuse_point_cloud(*args, bench_fusion_config(2))) == on_gt["points"]
+    assert len(fuse_point_cloud(*args, FusionConfig())) == 0  # what the benchmark timed before
+
+
 # ------------------------------------------------------------------------------------ the CLI
 
 
@@ -113,7 +134,9 @@ def test_cli_json_has_every_field():
         st = report["stages"][name]
         assert st["calls"] == calls[name], name
         assert st["cpu_ms"] > 0 and st["device_ms"] is None
-    assert report["fusion"]["ms"] > 0 and report["fusion"]["views"] == 2 and report["fusion"]["points"] >= 0
+    fu = report["fusion"]
+    assert fu["ms"] > 0 and fu["views"] == 2 and fu["neighbours"] == [[1], [0]]
+    assert "min_consistent_views 1" in fu["config"]  # two timed views: one other view can agree
     acc = report["accuracy"]
     for share in (*acc["under"].values(), *acc["inv_under"].values(), acc["completeness"]):
         assert 0.0 <= share <= 1.0

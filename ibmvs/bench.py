@@ -53,6 +53,7 @@ from ibmvs import __version__, ops
 from ibmvs.device import resolve_device
 from ibmvs.errors import InputError
 from ibmvs.eval.depth import DEFAULT_THRESHOLDS, depth_metrics, threshold_label
+from ibmvs.fusion import FusionConfig, fuse_point_cloud
 from ibmvs.geometry import camera_center, relative_pose, transform
 from ibmvs.model import (DEFAULT_WEIGHTS, IBMVS, ViewCameras, auto_image_chunk, auto_source_chunk, estimate_depth, load_model,
                          use_channels_last)
@@ -451,8 +452,6 @@ def bench_fusion_config(num_views: int) -> FusionConfig:
     """The fusion the benchmark times over ``num_views`` depth maps: the defaults, with the number of
     agreeing views required capped at the ``num_views - 1`` other views (with the default 3 and
     fewer than 4 timed views no pixel could be kept, and the time would be of an empty fusion)."""
-    from ibmvs.fusion import FusionConfig
-
     default = FusionConfig()
     return dataclasses.replace(default, min_consistent_views=max(1, min(default.min_consistent_views, num_views - 1)))
 
@@ -572,8 +571,6 @@ class _ViewRunner:
 
     def fusion(self, refs: list[int], depths: list[np.ndarray]) -> dict:
         """Time :func:`fuse_point_cloud` of the depth maps of ``refs`` (on the device)."""
-        from ibmvs.fusion import FusionConfig, fuse_point_cloud
-
         sc, dev = self.scene, self.device
         idx = torch.tensor(refs)
         d = torch.from_numpy(np.stack(depths)).to(dev)
@@ -582,11 +579,8 @@ class _ViewRunner:
         cfg = bench_fusion_config(len(refs))
         with _ViewTimer(dev) as tm:
             cloud = fuse_point_cloud(d, Ks, Rs, ts, sc.images[idx].to(dev), nb, cfg)
-        note = "FusionConfig() defaults"
-        if cfg.min_consistent_views != FusionConfig().min_consistent_views:
-            note += (f", but min_consistent_views {cfg.min_consistent_views} (the default "
-                     f"{FusionConfig().min_consistent_views} needs at least {FusionConfig().min_consistent_views + 1} timed views)")
-        return {"ms": tm.wall_ms, "views": len(refs), "points": len(cloud), "neighbours": nb, "config": note}
+        return {"ms": tm.wall_ms, "views": len(refs), "points": len(cloud), "neighbours": nb,
+                "config": dataclasses.asdict(cfg)}
 
 
 def run_bench_detailed(cfg: BenchConfig, scene: BenchScene | None = None, model: IBMVS | None = None,

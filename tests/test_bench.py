@@ -11,10 +11,12 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from ibmvs.bench import (STAGES, BenchConfig, _view_schedule, bench_fusion_config, count_view_work, load_bench_model,
-                         parse_resolution, pooled_depth_accuracy, prepare_scene, run_bench_detailed, view_floor)
+from ibmvs.bench import (STAGES, BenchConfig, _view_schedule, _ViewRunner, bench_fusion_config, count_view_work,
+                         load_bench_model, parse_resolution, pooled_depth_accuracy, prepare_scene, run_bench_detailed,
+                         view_floor)
 from ibmvs.errors import InputError
 from ibmvs.eval.depth import depth_metrics
+from ibmvs.fusion import FusionConfig, fuse_point_cloud
 from ibmvs.geometry import relative_pose
 from ibmvs.model import IBMVS, ViewCameras, estimate_depth
 from ibmvs.model.layers import EpipolarDeformConv
@@ -94,8 +96,6 @@ def test_fusion_of_two_timed_views_keeps_the_consistent_pixels(tiny):
     """The timed fusion is not an empty one: with two timed views the default S_g = 3 could keep no
     pixel, so the benchmark asks for one agreeing view; on the GT depth maps it keeps the pixels
     both views see."""
-    from ibmvs.bench import _ViewRunner
-    from ibmvs.fusion import FusionConfig, fuse_point_cloud
 
     cfg, scene, run = tiny
     assert run.report["fusion"]["views"] == 2 and bench_fusion_config(2).min_consistent_views == 1
@@ -136,7 +136,7 @@ def test_cli_json_has_every_field():
         assert st["cpu_ms"] > 0 and st["device_ms"] is None
     fu = report["fusion"]
     assert fu["ms"] > 0 and fu["views"] == 2 and fu["neighbours"] == [[1], [0]]
-    assert "min_consistent_views 1" in fu["config"]  # two timed views: one other view can agree
+    assert fu["config"]["min_consistent_views"] == 1  # two timed views: one other view can agree
     acc = report["accuracy"]
     for share in (*acc["under"].values(), *acc["inv_under"].values(), acc["completeness"]):
         assert 0.0 <= share <= 1.0

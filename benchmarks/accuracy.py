@@ -53,7 +53,7 @@ from ibmvs.device import keep_freed_host_memory
 from ibmvs.errors import IbmvsError, InputError
 from ibmvs.eval.depth import depth_metrics
 from ibmvs.geometry import scale_intrinsics
-from ibmvs.io import atomic_write_text
+from ibmvs.io import atomic_write_text, strict_json
 from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, ViewCameras, estimate_depth, load_model
 
 REPO = Path(__file__).resolve().parents[1]
@@ -340,7 +340,7 @@ def run(cfg: AccuracyConfig, command: str = "") -> dict:
         report["results"] = col.results()
         report["wall_s"] = time.perf_counter() - start
         out_path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(out_path, json.dumps(report, indent=2, allow_nan=True) + "\n")
+        atomic_write_text(out_path, strict_json.dumps(report, indent=2) + "\n")  # NaN -> null
 
     jobs = []
     if cfg.motorcycle:

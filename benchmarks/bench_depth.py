@@ -26,7 +26,6 @@ with the CUDA cache emptied in between; configurations that would not finish ins
 from __future__ import annotations
 
 import datetime
-import json
 import re
 import time
 from pathlib import Path
@@ -36,9 +35,10 @@ import torch
 
 from ibmvs import ops
 from ibmvs.errors import IbmvsError
-from ibmvs.bench import (STAGES, BenchConfig, count_view_work, device_info, jsonable, load_bench_model,
-                         measure_device_rates, parse_resolution, prepare_scene, release_memory, resolve_device,
-                         run_bench, view_floor)
+from ibmvs.bench import (STAGES, BenchConfig, count_view_work, device_info, load_bench_model,
+                         measure_device_rates, parse_resolution, prepare_scene, release_memory, run_bench, view_floor)
+from ibmvs.device import resolve_device
+from ibmvs.io import strict_json
 
 RESOLUTIONS = ((1984, 1312), (1920, 1056), (1152, 864), (928, 512))
 QUICK_RESOLUTIONS = ((1984, 1312), (928, 512))
@@ -222,7 +222,7 @@ def main(device, quick, resolutions, max_minutes, repeats, warmup, sources, iter
 
     def save():
         results["elapsed_s"] = time.perf_counter() - t_start
-        out_path.write_text(json.dumps(jsonable(results), indent=1, allow_nan=False))
+        out_path.write_text(strict_json.dumps(results, indent=1))
 
     log(f"measuring the card: matmul and copy rates on {dev}")
     try:

@@ -6,11 +6,11 @@ on stdout with ``--json`` (progress and notices go to stderr; NaN is written as 
 """
 from __future__ import annotations
 
-import json
 
 import click
 
-from ibmvs.bench import BenchConfig, format_report, jsonable, parse_resolution, run_bench
+from ibmvs.bench import BenchConfig, format_report, parse_resolution, run_bench
+from ibmvs.io import strict_json
 
 
 @click.command(name="bench")
@@ -50,6 +50,6 @@ def command(resolution, sources, iters, dtype, backend, device, warmup, repeats,
     ).validate()
     report = run_bench(cfg, log=lambda msg: click.echo(msg, err=True))
     if as_json:
-        click.echo(json.dumps(jsonable(report), allow_nan=False))
+        click.echo(strict_json.dumps(report))
     else:
         click.echo(format_report(report))

@@ -7,7 +7,6 @@ or one JSON object with ``--json`` (NaN is written as ``null``).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 
 import click
@@ -15,6 +14,7 @@ import click
 from ibmvs.errors import InputError
 from ibmvs.eval.cloud import DEFAULT_TOLERANCES, CloudEvalConfig, evaluate_cloud
 from ibmvs.eval.depth import DEFAULT_THRESHOLDS, DepthEvalConfig, evaluate_depth_dirs
+from ibmvs.io import strict_json
 
 
 def _float_list(text: str, option: str) -> tuple[float, ...]:
@@ -26,17 +26,6 @@ def _float_list(text: str, option: str) -> tuple[float, ...]:
     if not values:
         raise InputError(f"{option}: expected comma-separated numbers, got {text!r}")
     return values
-
-
-def _jsonable(obj):
-    """NaN / inf -> None so that the output is strict JSON."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    return obj
 
 
 def _pct(x) -> str:
@@ -81,7 +70,7 @@ def depth(pred_dir, gt_dir, kind, thresholds, resize, as_json):
     cfg.validate()
     res = evaluate_depth_dirs(pred_dir, gt_dir, **dataclasses.asdict(cfg))
     if as_json:
-        click.echo(json.dumps(_jsonable({"config": dataclasses.asdict(cfg), **res}), allow_nan=False))
+        click.echo(strict_json.dumps({"config": dataclasses.asdict(cfg), **res}))
         return
     labels = list(res["overall"]["under"])
     header = ["view", "valid px", "missing", "abs-rel"] + [f"<{l}" for l in labels]
@@ -130,7 +119,7 @@ def cloud(cloud_path, gt_path, tol, voxel, max_dist, as_json):
     res = evaluate_cloud(recon, gt, **dataclasses.asdict(cfg))
     if as_json:
         out = {"config": dataclasses.asdict(cfg), "cloud": cloud_path, "gt": gt_path, **res}
-        click.echo(json.dumps(_jsonable(out), allow_nan=False))
+        click.echo(strict_json.dumps(out))
         return
     click.echo(f"reconstruction: {cloud_path} ({res['num_recon']} points)")
     click.echo(f"ground truth:   {gt_path} ({res['num_gt']} points)")

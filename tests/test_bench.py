@@ -11,9 +11,9 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from ibmvs.bench import (STAGES, BenchConfig, _view_schedule, _ViewRunner, bench_fusion_config, count_view_work,
-                         load_bench_model, parse_resolution, pooled_depth_accuracy, prepare_scene, run_bench_detailed,
-                         view_floor)
+from ibmvs.bench import (STAGES, BenchConfig, bench_fusion_config, count_view_work, load_bench_model, parse_resolution,
+                         prepare_scene, run_bench_detailed, view_floor)
+from ibmvs.bench.runner import _view_schedule, _ViewRunner
 from ibmvs.errors import InputError
 from ibmvs.eval.depth import depth_metrics
 from ibmvs.fusion import FusionConfig, fuse_point_cloud
@@ -80,16 +80,6 @@ def test_bench_measures_the_scene_views(tiny):
         out = estimate_depth(model, synth.images[r][None], synth.images[src][None], cams,
                              torch.tensor([lo]), torch.tensor([hi]), iterations=cfg.iters)
         np.testing.assert_allclose(run.depths[i], out.depth[0, 0].numpy(), rtol=1e-5)
-
-
-def test_pooled_accuracy_constructed_case():
-    g1, d1 = np.full((2, 2), 10.0), np.full((2, 2), 10.05)  # 0.5 % error
-    g2, d2 = np.full((1, 4), 10.0), np.array([[0.0, 10.3, 10.3, 10.3]])  # one missing, three at 3 %
-    acc = pooled_depth_accuracy([d1, d2], [g1, g2])
-    assert acc["num_valid"] == 8 and acc["num_predicted"] == 7
-    assert acc["under"] == pytest.approx({"1%": 4 / 8, "2%": 4 / 8, "5%": 7 / 8})
-    assert acc["abs_rel"] == pytest.approx((4 * 0.005 + 3 * 0.03) / 7)
-    assert acc["completeness"] == pytest.approx(7 / 8)
 
 
 def test_fusion_of_two_timed_views_keeps_the_consistent_pixels(tiny):

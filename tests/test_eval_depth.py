@@ -11,7 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 from ibmvs.errors import InputError
-from ibmvs.eval.depth import depth_metrics, evaluate_depth_dirs, resize_nearest
+from ibmvs.eval.depth import depth_metrics, evaluate_depth_dirs, pooled_depth_metrics, resize_nearest
 from ibmvs_cli.main import cli
 
 THRESHOLDS = (0.01, 0.02, 0.05)
@@ -150,6 +150,22 @@ def dirs(tmp_path):
     write_pfm(gt_dir / "DSC_2.png.pfm", g2)
     np.save(gt_dir / "only_gt.npy", g2)
     return pred_dir, gt_dir, (p1, g1, p2, g2)
+
+
+def test_pooled_metrics_constructed_case():
+    g1, d1 = np.full((2, 2), 10.0), np.full((2, 2), 10.05)  # 0.5 % error
+    g2, d2 = np.full((1, 4), 10.0), np.array([[0.0, 10.3, 10.3, 10.3]])  # one missing, three at 3 %
+    pooled, per_view = pooled_depth_metrics([d1, d2], [g1, g2])
+    assert pooled["num_valid"] == 8 and pooled["num_predicted"] == 7
+    assert pooled["under"] == pytest.approx({"1%": 4 / 8, "2%": 4 / 8, "5%": 7 / 8})
+    assert pooled["abs_rel"] == pytest.approx((4 * 0.005 + 3 * 0.03) / 7)
+    assert pooled["completeness"] == pytest.approx(7 / 8)
+    assert per_view[1]["num_predicted"] == 3 and per_view[1]["under"] == pytest.approx({"1%": 0, "2%": 0, "5%": 3 / 4})
+    # a mask drops pixels from both the valid and the predicted counts
+    pooled_m, _ = pooled_depth_metrics([d1, d2], [g1, g2], masks=[None, np.array([[True, True, False, False]])])
+    assert pooled_m["num_valid"] == 6 and pooled_m["num_predicted"] == 5
+    with pytest.raises(InputError):
+        pooled_depth_metrics([d1], [g1, g2])
 
 
 def test_dirs_match_views_across_formats(dirs):

@@ -173,6 +173,33 @@ def depth_metrics(pred, gt, mask=None, thresholds=DEFAULT_THRESHOLDS) -> dict:
     return _finish(_depth_sums(pred, gt, mask, thresholds), thresholds)
 
 
+def pooled_depth_metrics(preds, gts, masks=None, thresholds=DEFAULT_THRESHOLDS) -> tuple[dict, list[dict]]:
+    """:func:`depth_metrics` of several views, per view and pooled over all their pixels.
+
+    The pooled metrics add the counts and error sums of the views, so they equal
+    :func:`depth_metrics` of all pixels at once (shares weighted by each view's valid GT pixels,
+    ``abs_rel`` by its predicted pixels).
+
+    Args:
+        preds, gts: sequences of ``[H_i, W_i]`` depth maps (as for :func:`depth_metrics`).
+        masks: optional sequence of ``[H_i, W_i]`` boolean maps (or None).
+        thresholds: relative-error thresholds.
+
+    Returns:
+        ``(pooled, per_view)``: metrics dicts as from :func:`depth_metrics`.
+    """
+    ts = _check_thresholds(thresholds)
+    masks = [None] * len(preds) if masks is None else list(masks)
+    if not len(preds) == len(gts) == len(masks) or not len(preds):
+        raise InputError(f"pooled depth metrics need as many predictions as GT maps (and masks), at least one; "
+                         f"got {len(preds)}, {len(gts)}, {len(masks)}")
+    sums = [_depth_sums(p, g, m, ts) for p, g, m in zip(preds, gts, masks)]
+    total = sums[0]
+    for s in sums[1:]:
+        total = _add_sums(total, s)
+    return _finish(total, ts), [_finish(s, ts) for s in sums]
+
+
 def resize_nearest(depth: np.ndarray, height: int, width: int) -> np.ndarray:
     """Nearest-neighbour resize of ``[h, w]`` to ``[height, width]`` by pixel centres.
 

@@ -38,6 +38,7 @@ from ibmvs import distributed
 from ibmvs.device import resolve_device
 from ibmvs.data.datasets import SyntheticDataset, collate, mix_seed, open_dataset
 from ibmvs.errors import InputError
+from ibmvs.io import strict_json
 from ibmvs.io.atomic import atomic_write_text
 from ibmvs.model.checkpoint import load_model, read_checkpoint, save_checkpoint
 from ibmvs.model.config import ModelConfig
@@ -210,17 +211,6 @@ def _set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def _strict_json(obj):
-    """NaN / inf -> None so that every metrics line is strict JSON."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _strict_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_strict_json(v) for v in obj]
-    return obj
-
-
 # ------------------------------------------------------------------------------------ trainer
 class Trainer:
     """One training stage in a run folder.
@@ -326,7 +316,7 @@ class Trainer:
             return
         self.run_dir.mkdir(parents=True, exist_ok=True)
         with open(self.run_dir / METRICS, "a", encoding="utf-8") as f:
-            f.write(json.dumps(_strict_json(record)) + "\n")
+            f.write(strict_json.dumps(record) + "\n")
 
     def _truncate_metrics(self, step: int) -> None:
         """Drop lines written after the checkpoint being resumed (they will be written again)."""

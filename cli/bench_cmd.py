@@ -6,7 +6,6 @@ on stdout with ``--json`` (progress and notices go to stderr; NaN is written as 
 """
 from __future__ import annotations
 
-
 import click
 
 from ibmvs.bench import BenchConfig, format_report, parse_resolution, run_bench

@@ -164,7 +164,7 @@ def test_pooled_metrics_constructed_case():
     # a mask drops pixels from both the valid and the predicted counts
     pooled_m, _ = pooled_depth_metrics([d1, d2], [g1, g2], masks=[None, np.array([[True, True, False, False]])])
     assert pooled_m["num_valid"] == 6 and pooled_m["num_predicted"] == 5
-    with pytest.raises(InputError):
+    with pytest.raises(ValueError):
         pooled_depth_metrics([d1], [g1, g2])
 
 

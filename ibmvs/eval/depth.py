@@ -27,6 +27,7 @@ mismatch when ``resize="refuse"``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from pathlib import Path
 
@@ -191,13 +192,10 @@ def pooled_depth_metrics(preds, gts, masks=None, thresholds=DEFAULT_THRESHOLDS) 
     ts = _check_thresholds(thresholds)
     masks = [None] * len(preds) if masks is None else list(masks)
     if not len(preds) == len(gts) == len(masks) or not len(preds):
-        raise InputError(f"pooled depth metrics need as many predictions as GT maps (and masks), at least one; "
+        raise ValueError(f"pooled depth metrics need as many predictions as GT maps (and masks), at least one; "
                          f"got {len(preds)}, {len(gts)}, {len(masks)}")
     sums = [_depth_sums(p, g, m, ts) for p, g, m in zip(preds, gts, masks)]
-    total = sums[0]
-    for s in sums[1:]:
-        total = _add_sums(total, s)
-    return _finish(total, ts), [_finish(s, ts) for s in sums]
+    return _finish(functools.reduce(_add_sums, sums), ts), [_finish(s, ts) for s in sums]
 
 
 def resize_nearest(depth: np.ndarray, height: int, width: int) -> np.ndarray:
@@ -354,23 +352,22 @@ def evaluate_depth_dirs(
             f"{pred_dir}: no depth map whose view matches one in {gt_dir} "
             f"({len(preds)} predicted, {len(gts)} ground-truth maps found)"
         )
-    views, resized, total = {}, [], None
+    views, resized, sums = {}, [], []
     for view in common:
         gt = _read_map(gts[view])
         pred = _read_map(preds[view])
         if pred.shape != gt.shape:
             pred = _match_size(pred, gt.shape, resize, view)
             resized.append(view)
-        sums = _depth_sums(pred, gt, None, ts)
-        views[view] = _finish(sums, ts)
-        total = sums if total is None else _add_sums(total, sums)
+        sums.append(_depth_sums(pred, gt, None, ts))
+        views[view] = _finish(sums[-1], ts)
     return {
         "pred_dir": str(pred_dir),
         "gt_dir": str(gt_dir),
         "kind": kind,
         "thresholds": list(ts),
         "views": views,
-        "overall": _finish(total, ts),
+        "overall": _finish(functools.reduce(_add_sums, sums), ts),
         "unmatched_pred": sorted(set(preds) - set(gts)),
         "unmatched_gt": sorted(set(gts) - set(preds)),
         "resized": resized,

@@ -240,11 +240,11 @@ def test_synthetic_scene_reuse_serves_each_scene_reuse_times_per_block():
 
 
 def test_synthetic_scene_reuse_renders_each_scene_once_and_matches_a_fresh_render(monkeypatch):
-    import ibmvs.data.datasets as datasets
+    import ibmvs.data.datasets.synthetic_stream as stream
 
     calls = []
-    real = datasets.synthetic_sample
-    monkeypatch.setattr(datasets, "synthetic_sample", lambda *a, **k: calls.append(a[1]) or real(*a, **k))
+    real = stream.synthetic_sample
+    monkeypatch.setattr(stream, "synthetic_sample", lambda *a, **k: calls.append(a[1]) or real(*a, **k))
     ds = SyntheticDataset(num_src=1, width=32, height=32, seed=0, reuse=2, pool=3)
     samples = [ds[i] for i in range(6)]
     assert len(calls) == 3 and len(set(calls)) == 3  # three scenes, each rendered once

@@ -14,14 +14,14 @@ VERSION = "0.1.0"
 # Optional compiled extension ``ibmvs._C`` (csrc/): C++ always, CUDA when the installed torch has
 # CUDA and nvcc is found. IBMVS_BUILD_EXT=0 skips it, IBMVS_FORCE_CUDA=1 forces the CUDA kernels.
 # A failed build only prints a warning: at run time ibmvs then JIT-compiles csrc/ or falls back to
-# the pure-PyTorch ops (see ibmvs/ops/_ext.py).
+# the pure-PyTorch ops (see ibmvs/ops/_loader.py).
 _CPP_SOURCES = ["ops.cpp", "ext.cpp", "epipolar_conv_cpu.cpp", "update_entropy_cpu.cpp"]
 _CUDA_SOURCES = ["epipolar_conv_cuda.cu", "update_entropy_cuda.cu"]
 _HEADERS = ["cpu_math.h", "epipolar_conv.h", "epipolar_geometry.h", "update_entropy.h"]
 
 
 def _source_digest() -> str:
-    """Digest of csrc/ (same recipe as ibmvs.ops._ext._source_digest): a stale prebuilt module is
+    """Digest of csrc/ (same recipe as ibmvs.ops._loader._source_digest): a stale prebuilt module is
     recognised at run time in a source checkout and replaced by a JIT build."""
     import hashlib
 

@@ -16,7 +16,7 @@ import shutil
 import pytest
 import torch
 
-from ibmvs.ops import _ext
+from ibmvs.ops import _ext, _loader
 from ibmvs.ops import _torch_impl as ref
 from tests.test_ops_ext import assert_close_scaled, in_nan_buffer, make_case, make_update
 
@@ -219,9 +219,9 @@ def test_model_gpu_path_on_emulated_kernels_matches_torch(emu, monkeypatch):
     [cuda-True-True]`` checks on the device."""
     from tests.test_ops_ext import _compare_model_backends
 
-    monkeypatch.setattr(_ext, "_module", emu)
-    monkeypatch.setattr(_ext, "_error", None)
-    monkeypatch.setattr(_ext, "_tried", True)
+    monkeypatch.setattr(_loader, "_module", emu)
+    monkeypatch.setattr(_loader, "_error", None)
+    monkeypatch.setattr(_loader, "_tried", True)
     monkeypatch.setattr(_ext, "sampling_layout", lambda x: x)  # what it returns on CUDA with the NHWC kernel
     monkeypatch.setenv("IBMVS_VEC_UPDATE", "1")
     emu.clear_emulated_launches()

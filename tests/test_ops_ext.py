@@ -13,7 +13,7 @@ import torch
 
 from ibmvs import ops
 from ibmvs.geometry import epipolar_sample_points, intrinsic_matrix, quaternion_to_rotation, relative_pose
-from ibmvs.ops import _ext
+from ibmvs.ops import _ext, _loader
 from ibmvs.ops import _torch_impl as ref
 
 
@@ -355,11 +355,11 @@ def test_wrapper_rejects_bad_shapes_dtypes_and_devices(ext):
 
 
 def test_available_reports_one_line_and_required_raises(ext, monkeypatch, capsys):
-    saved = (_ext._module, _ext._error, _ext._tried, _ext._notified)
-    monkeypatch.setattr(_ext, "_load_prebuilt", lambda: (None, "no usable prebuilt ibmvs._C (simulated)"))
-    monkeypatch.setattr(_ext, "_load_jit", lambda: (None, "JIT build failed: simulated"))
+    saved = (_loader._module, _loader._error, _loader._tried, _loader._notified)
+    monkeypatch.setattr(_loader, "_load_prebuilt", lambda: (None, "no usable prebuilt ibmvs._C (simulated)"))
+    monkeypatch.setattr(_loader, "_load_jit", lambda: (None, "JIT build failed: simulated"))
     try:
-        _ext.reset_for_tests()
+        _loader.reset_for_tests()
         with pytest.raises(ImportError, match=r"^ibmvs: compiled extension unavailable \(JIT build failed: simulated"):
             _ext.available(required=True)
         with pytest.raises(ImportError, match="compiled extension unavailable"):
@@ -373,38 +373,38 @@ def test_available_reports_one_line_and_required_raises(ext, monkeypatch, capsys
         assert len(lines) == 1, err
         assert lines[0].startswith("ibmvs: compiled extension unavailable (") and "pure-PyTorch" in lines[0]
     finally:
-        _ext._module, _ext._error, _ext._tried, _ext._notified = saved
+        _loader._module, _loader._error, _loader._tried, _loader._notified = saved
 
 
 def test_auto_prefers_reference_when_build_lacks_cuda_on_a_gpu_machine(monkeypatch, capsys):
     from types import SimpleNamespace
 
-    saved = (_ext._module, _ext._error, _ext._tried, _ext._notified)
+    saved = (_loader._module, _loader._error, _loader._tried, _loader._notified)
     cpu_only = SimpleNamespace(has_cuda=lambda: False)
-    monkeypatch.setattr(_ext, "_load", lambda: (cpu_only, None))
+    monkeypatch.setattr(_loader, "_load", lambda: (cpu_only, None))
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     try:
-        _ext._notified = False
+        _loader._notified = False
         assert _ext.available(required=True) is True  # 'ext': usable for CPU tensors
         assert _ext.available(required=False) is False  # 'auto': the reference runs on the GPU
         err = capsys.readouterr().err.strip()
         assert err.count("\n") == 0 and "built without CUDA kernels" in err
         with pytest.raises(RuntimeError, match="built without CUDA kernels"):
-            _ext._lib(torch.device("cuda"))
+            _loader.compiled_module(torch.device("cuda"))
     finally:
-        _ext._module, _ext._error, _ext._tried, _ext._notified = saved
+        _loader._module, _loader._error, _loader._tried, _loader._notified = saved
 
 
 def test_prebuilt_module_is_checked_for_torch_version_and_staleness(monkeypatch):
     from types import SimpleNamespace
 
-    current = SimpleNamespace(torch_version=_ext._torch_major_minor(), source_digest="x" + _ext._source_digest())
+    current = SimpleNamespace(torch_version=_loader._torch_major_minor(), source_digest="x" + _loader._source_digest())
     modules = {"current": current,
                "stale": SimpleNamespace(torch_version=current.torch_version, source_digest="x0000000000000000"),
                "other_torch": SimpleNamespace(torch_version="1.0", source_digest=current.source_digest)}
     for name, mod in modules.items():
-        monkeypatch.setattr(_ext.importlib, "import_module", lambda _name, mod=mod: mod)
-        loaded, reason = _ext._load_prebuilt()
+        monkeypatch.setattr(_loader.importlib, "import_module", lambda _name, mod=mod: mod)
+        loaded, reason = _loader._load_prebuilt()
         if name == "current":
             assert loaded is mod and reason is None
         else:

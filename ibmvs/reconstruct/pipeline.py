@@ -1,11 +1,13 @@
 """``ibmvs reconstruct``: COLMAP scene -> per-view IB-MVS depth -> fused point cloud."""
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import click
@@ -15,18 +17,18 @@ import torch
 from ibmvs import __version__, distributed, ops
 from ibmvs.device import resolve_device
 from ibmvs.errors import InputError
-from ibmvs.fusion import FusionConfig, fuse_point_cloud, normals_from_depth
+from ibmvs.fusion import FusedCloud, FusionConfig, fuse_point_cloud, normals_from_depth
 from ibmvs.io.atomic import atomic_write_text
 from ibmvs.io.dense import write_dense_map
 from ibmvs.io.ply import write_point_cloud, write_vis
-from ibmvs.model import DEFAULT_WEIGHTS, load_model
+from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, load_model
 from ibmvs.reconstruct.config import DEFAULT_MAX_SIZE, ReconstructConfig
 from ibmvs.reconstruct.depth_stage import DepthEstimator, available_bytes, estimate_view_bytes
 from ibmvs.reconstruct.previews import write_confidence_preview, write_depth_preview
-from ibmvs.reconstruct.views import make_work_views, undistorted_sizes, working_size
+from ibmvs.reconstruct.views import WorkView, make_work_views, undistorted_sizes, working_size
 from ibmvs.reconstruct.workspace import Workspace
 from ibmvs.scene import Scene
-from ibmvs.view_selection import ViewSelectionConfig, geometric_sources, plan_views
+from ibmvs.view_selection import ViewPlan, ViewSelectionConfig, geometric_sources, plan_views
 
 
 def check_writable(out: Path, workspace: Path) -> None:
@@ -92,127 +94,197 @@ def reconstruct(cfg: ReconstructConfig, log=None, progress: bool = True) -> dict
         return _reconstruct(cfg, dctx, log if dctx.is_main else (lambda msg: None), progress and dctx.is_main)
 
 
+@dataclass
+class _Inputs:
+    """What the checks of the input established (the same on every rank)."""
+
+    device: torch.device
+    scene: Scene
+    plan: ViewPlan
+    weights: Path
+    model: IBMVS
+    fusion: FusionConfig
+
+
+@dataclass
+class _Work:
+    """The working views (undistorted, at the resolution that fits) and where their results go."""
+
+    ws: Workspace
+    views: list[WorkView]
+    estimator: DepthEstimator
+    record: Path  # where a failed rank leaves its traceback
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        """``(W, H)``: the largest width and height of the views (the fusion's common grid)."""
+        return max(v.size[0] for v in self.views), max(v.size[1] for v in self.views)
+
+
 def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, progress: bool) -> dict:
+    """:func:`reconstruct` on one rank: check, prepare the views, estimate depths, fuse (rank 0)."""
     t_start = time.perf_counter()
     times: dict[str, float] = {}
-
-    # 1. validate everything before doing any work (on every rank) ----------------------------
-    with dctx.guard("input validation"):
-        device = dctx.device if dctx.distributed else resolve_device(cfg.device)
-        check_writable(cfg.out, cfg.workspace)
-        if not cfg.images.is_dir():
-            raise InputError(f"--images {cfg.images}: image folder not found")
-        scene = Scene.load(cfg.sparse, cfg.images, check_images=True, strict=True)
-        if len(scene.views) < 2:
-            raise InputError(f"{cfg.sparse}: needs at least 2 registered images, found {len(scene.views)}")
-        if len(scene.points) == 0 and cfg.depth_range is None:
-            raise InputError(f"{cfg.sparse}: the model has no 3D points; give --depth-range MIN,MAX")
-        plan = plan_views(scene, ViewSelectionConfig(num_src=cfg.num_src), depth_range=cfg.depth_range)
-        for w in plan.depth.warnings:
-            log(f"warning: {w}")
-        no_src = [scene.views[i].name for i, s in enumerate(plan.sources) if not s]
-        if no_src and cfg.depth_range is not None:  # no shared points (e.g. converted rings): use the poses
-            fallback = geometric_sources(np.stack([v.center for v in scene.views]),
-                                         np.stack([np.asarray(v.R)[2] for v in scene.views]), cfg.num_src)
-            plan.sources = [s or f for s, f in zip(plan.sources, fallback)]
-            log(f"warning: {len(no_src)} view(s) share no sparse points with other views; "
-                "their source views were chosen from the camera poses")
-            no_src = [scene.views[i].name for i, s in enumerate(plan.sources) if not s]
-        if no_src:
-            raise InputError(f"view {no_src[0]} shares no sparse points with any other view "
-                             f"({len(no_src)} such view(s)); cannot pick source views")
-        weights = cfg.weights or DEFAULT_WEIGHTS
-        model = load_model(weights, device)
-        ops.set_backend(cfg.backend)
-        fusion_cfg = FusionConfig.preset(cfg.preset, min_consistent_views=cfg.min_consistent_views,
-                                         reproj_error=cfg.reproj_error, rel_depth_error=cfg.rel_depth_error,
-                                         confidence_threshold=cfg.min_confidence)
-        if cfg.min_consistent_views is None and fusion_cfg.min_consistent_views > cfg.num_src:
-            log(f"warning: the '{cfg.preset}' fusion preset asks for S_g={fusion_cfg.min_consistent_views} agreeing "
-                f"views but only {cfg.num_src} source views are used; using S_g={cfg.num_src} (set --min-views)")
-            fusion_cfg.min_consistent_views = cfg.num_src
+    with dctx.guard("input validation"):  # 1. every check before any work, on every rank
+        inp = _check_input(cfg, dctx, log)
     times["load"] = time.perf_counter() - t_start
 
-    # 2. working views: undistortion (cached), resolution, memory ---------------------------
     t0 = time.perf_counter()
+    work = _prepare_views(cfg, dctx, inp, log)  # 2. undistortion (cached), resolution, memory
+    times["prepare"] = time.perf_counter() - t0
+    ranks = f", {dctx.world_size} ranks ({dctx.backend})" if dctx.distributed else ""
+    log(f"ibmvs: {len(work.views)} views at up to {work.grid[0]}x{work.grid[1]}, S={cfg.num_src}, T={cfg.iters}, "
+        f"device {inp.device}{ranks}, {cfg.dtype}, ops backend {ops.resolved_backend(cfg.backend)}")
+
+    t0 = time.perf_counter()
+    per_view_seconds, skipped = _estimate_depths(cfg, dctx, inp, work, progress)  # 3. this rank's views
+    per_rank = dctx.gather(per_view_seconds)  # also the barrier: every depth map is written now
+    times["depth"] = time.perf_counter() - t0
+    if not dctx.is_main:
+        return {"rank": dctx.rank, "views_computed": len(per_view_seconds), "per_view_s": per_view_seconds,
+                "workspace": str(work.ws.root), "device": str(inp.device)}
+    per_view_seconds = {k: s for d in per_rank for k, s in d.items()}
+
+    t0 = time.perf_counter()
+    cloud = _fuse(cfg, inp, work)  # 4. geometric consistency, the cloud and the fused depth maps
+    times["fusion"] = time.perf_counter() - t0
+    times["total"] = time.perf_counter() - t_start
+
+    diag = cloud.diagnostics
+    summary = {
+        "views": len(work.views), "views_computed": len(per_view_seconds), "views_resumed": skipped,
+        "points": len(cloud), "cloud": str(cfg.out), "workspace": str(work.ws.root),
+        "size": list(work.grid), "device": str(inp.device), "dtype": cfg.dtype,
+        "backend": ops.resolved_backend(cfg.backend), "times_s": times, "per_view_s": per_view_seconds,
+        "ranks": {"world_size": dctx.world_size, "backend": dctx.backend,
+                  "views_per_rank": [len(d) for d in per_rank]},
+        "fusion": {"config": inp.fusion.__dict__, "diagnostics": diag.to_dict(), "explanation": diag.explain(inp.fusion)},
+    }
+    atomic_write_text(work.ws.root / "ibmvs_summary.json", json.dumps(summary, indent=1, default=str))
+    mean_view = np.mean(list(per_view_seconds.values())) if per_view_seconds else 0.0
+    log(f"ibmvs: {len(cloud)} points from {len(work.views)} views -> {cfg.out} "
+        f"(depth {times['depth']:.1f} s, {mean_view:.2f} s/view; fusion {times['fusion']:.1f} s; total {times['total']:.1f} s)")
+    if diag.kept / max(diag.valid_pixels, 1) < 0.05:
+        log(f"warning: {diag.explain(inp.fusion)}")
+    return summary
+
+
+def _check_input(cfg: ReconstructConfig, dctx: distributed.DistContext, log) -> _Inputs:
+    """Every check of the input (scene, sources, depth ranges, weights, fusion settings); writes nothing."""
+    device = dctx.device if dctx.distributed else resolve_device(cfg.device)
+    check_writable(cfg.out, cfg.workspace)
+    if not cfg.images.is_dir():
+        raise InputError(f"--images {cfg.images}: image folder not found")
+    scene = Scene.load(cfg.sparse, cfg.images, check_images=True, strict=True)
+    if len(scene.views) < 2:
+        raise InputError(f"{cfg.sparse}: needs at least 2 registered images, found {len(scene.views)}")
+    if len(scene.points) == 0 and cfg.depth_range is None:
+        raise InputError(f"{cfg.sparse}: the model has no 3D points; give --depth-range MIN,MAX")
+    plan = plan_views(scene, ViewSelectionConfig(num_src=cfg.num_src), depth_range=cfg.depth_range)
+    for w in plan.depth.warnings:
+        log(f"warning: {w}")
+    no_src = [scene.views[i].name for i, s in enumerate(plan.sources) if not s]
+    if no_src and cfg.depth_range is not None:  # no shared points (e.g. converted rings): use the poses
+        fallback = geometric_sources(np.stack([v.center for v in scene.views]),
+                                     np.stack([np.asarray(v.R)[2] for v in scene.views]), cfg.num_src)
+        plan.sources = [s or f for s, f in zip(plan.sources, fallback)]
+        log(f"warning: {len(no_src)} view(s) share no sparse points with other views; "
+            "their source views were chosen from the camera poses")
+        no_src = [scene.views[i].name for i, s in enumerate(plan.sources) if not s]
+    if no_src:
+        raise InputError(f"view {no_src[0]} shares no sparse points with any other view "
+                         f"({len(no_src)} such view(s)); cannot pick source views")
+    weights = Path(cfg.weights or DEFAULT_WEIGHTS)
+    model = load_model(weights, device)
+    ops.set_backend(cfg.backend)
+    fusion = FusionConfig.preset(cfg.preset, min_consistent_views=cfg.min_consistent_views,
+                                 reproj_error=cfg.reproj_error, rel_depth_error=cfg.rel_depth_error,
+                                 confidence_threshold=cfg.min_confidence)
+    if cfg.min_consistent_views is None and fusion.min_consistent_views > cfg.num_src:
+        log(f"warning: the '{cfg.preset}' fusion preset asks for S_g={fusion.min_consistent_views} agreeing "
+            f"views but only {cfg.num_src} source views are used; using S_g={cfg.num_src} (set --min-views)")
+        fusion.min_consistent_views = cfg.num_src
+    return _Inputs(device, scene, plan, weights, model, fusion)
+
+
+def _prepare_views(cfg: ReconstructConfig, dctx: distributed.DistContext, inp: _Inputs, log) -> _Work:
+    """Fit the resolution to the memory (before anything is written), then undistort the views and
+    write the workspace's images, sparse model, patch-match.cfg and config (rank 0; shared out)."""
     ws = Workspace(cfg.workspace)
-    max_size = cfg.max_size if cfg.max_size is not None else DEFAULT_MAX_SIZE[device.type]
-    with dctx.guard("estimating the memory"):  # before anything is written
-        max_size = _fit_memory(undistorted_sizes(scene), max_size, cfg, device, log)
+    max_size = cfg.max_size if cfg.max_size is not None else DEFAULT_MAX_SIZE[inp.device.type]
+    with dctx.guard("estimating the memory"):
+        max_size = _fit_memory(undistorted_sizes(inp.scene), max_size, cfg, inp.device, log)
     fitted = min(dctx.gather(max_size))  # every rank uses the resolution of the one with the least memory
     if fitted < max_size:
         log(f"warning: another rank has less free memory; every rank uses a longest side of {fitted}")
     max_size = fitted
-    record = ws.root / "stereo" / "ibmvs_state" / f"rank{dctx.rank}.error"  # a failed rank's traceback
+    record = ws.root / "stereo" / "ibmvs_state" / f"rank{dctx.rank}.error"
     with dctx.guard("preparing the working views", record):  # rank 0 fills the undistortion cache ...
         if dctx.is_main:
             for stale in (ws.root / "stereo" / "ibmvs_state").glob("rank*.error"):  # of an earlier failed run
                 stale.unlink()
             ws.root.mkdir(parents=True, exist_ok=True)
-            views = make_work_views(scene, ws.root, max_size)
+            views = make_work_views(inp.scene, ws.root, max_size)
     with dctx.guard("preparing the working views", record):  # ... that the other ranks then reuse
         if not dctx.is_main:
-            views = make_work_views(scene, ws.root, max_size)
-    estimator = DepthEstimator(model, views, device, cfg.dtype, cfg.feature_cache)
+            views = make_work_views(inp.scene, ws.root, max_size)
+    estimator = DepthEstimator(inp.model, views, inp.device, cfg.dtype, cfg.feature_cache)
     with dctx.guard("writing the workspace", record):
         part = dctx.shard(range(len(views)))  # the depth-map-resolution images, in blocks over the ranks
         ws.write_images([views[i] for i in part], lambda k: estimator.image(part[k]))
         if dctx.is_main:
-            ws.write_sparse(scene, views)
-            ws.write_cfgs(views, plan.sources)
+            ws.write_sparse(inp.scene, views)
+            ws.write_cfgs(views, inp.plan.sources)
             atomic_write_text(ws.root / "ibmvs_config.json", json.dumps(
-                {"ibmvs_version": __version__, "config": cfg.to_dict(), "max_size": max_size, "device": str(device),
-                 "world_size": dctx.world_size, "backend": ops.resolved_backend(cfg.backend),
-                 "fusion": fusion_cfg.__dict__, "weights": str(weights)}, indent=1, default=str))
-    times["prepare"] = time.perf_counter() - t0
-    ranks = f", {dctx.world_size} ranks ({dctx.backend})" if dctx.distributed else ""
-    log(f"ibmvs: {len(views)} views at up to {max(v.size[0] for v in views)}x{max(v.size[1] for v in views)}, "
-        f"S={cfg.num_src}, T={cfg.iters}, device {device}{ranks}, {cfg.dtype}, "
-        f"ops backend {ops.resolved_backend(cfg.backend)}")
+                {"ibmvs_version": __version__, "config": cfg.to_dict(), "max_size": max_size,
+                 "device": str(inp.device), "world_size": dctx.world_size,
+                 "backend": ops.resolved_backend(cfg.backend), "fusion": inp.fusion.__dict__,
+                 "weights": str(inp.weights)}, indent=1, default=str))
+    return _Work(ws, views, estimator, record)
 
-    # 3. depth per view (the views still to do, in contiguous blocks over the ranks) ----------
-    t0 = time.perf_counter()
-    weights_id = _file_digest(Path(weights))
+
+def _estimate_depths(cfg: ReconstructConfig, dctx: distributed.DistContext, inp: _Inputs, work: _Work,
+                     progress: bool) -> tuple[dict[str, float], int]:
+    """Depth, confidence and normal maps of this rank's share of the views still to do (the others
+    are kept with --resume); returns ``({view name: seconds}, number of views resumed)``."""
+    views, plan = work.views, inp.plan
+    weights_id = _file_digest(inp.weights)
     d_ranges = [tuple(float(x) for x in plan.depth.ranges[i]) for i in range(len(views))]
     keys = [{"weights": weights_id, "iters": cfg.iters, "sources": [views[s].name for s in plan.sources[i]],
              "depth_range": list(d_ranges[i]), "size": list(v.size), "dtype": cfg.dtype,
              "K": np.round(v.K, 9).tolist()} for i, v in enumerate(views)]
-    done = [i for i in dctx.shard(range(len(views))) if cfg.resume and ws.view_done(views[i].name, keys[i])]
+    done = [i for i in dctx.shard(range(len(views))) if cfg.resume and work.ws.view_done(views[i].name, keys[i])]
     done = set().union(*dctx.gather(done))
     todo = [i for i in range(len(views)) if i not in done]
-    mine, skipped, per_view_seconds = dctx.shard(todo), len(done), {}
+    mine, per_view_seconds = dctx.shard(todo), {}
     bar = click.progressbar(length=len(views), label="depth maps", show_eta=True, show_pos=True, file=sys.stderr) \
         if progress else None
-    with (bar if bar is not None else _null()):
+    with bar if bar is not None else contextlib.nullcontext():
         if bar is not None:
-            bar.update(skipped)
+            bar.update(len(done))
         for r in range(-(-len(todo) // dctx.world_size)):  # rounds: every rank takes part in each one
             i = mine[r] if r < len(mine) else None
-            with dctx.guard(f"view {views[i].name}" if i is not None else "no view (waiting)", record,
+            with dctx.guard(f"view {views[i].name}" if i is not None else "no view (waiting)", work.record,
                             hint="the finished views are kept: rerun with --resume to compute the others"):
                 if i is not None:
                     v = views[i]
                     distributed.inject_fault(v.name)
                     tv = time.perf_counter()
-                    depth, conf = estimator.estimate(i, plan.sources[i], d_ranges[i], cfg.iters)
-                    K = torch.tensor(v.K, dtype=torch.float32)
-                    normals = normals_from_depth(torch.from_numpy(depth), K).numpy()
+                    depth, conf = work.estimator.estimate(i, plan.sources[i], d_ranges[i], cfg.iters)
+                    normals = normals_from_depth(torch.from_numpy(depth), torch.tensor(v.K, dtype=torch.float32)).numpy()
                     seconds = time.perf_counter() - tv
-                    ws.write_view(v.name, keys[i], depth, conf, normals, seconds)
+                    work.ws.write_view(v.name, keys[i], depth, conf, normals, seconds)
                     per_view_seconds[v.name] = seconds
             if bar is not None:
                 bar.update(min(dctx.world_size, len(todo) - r * dctx.world_size))
-    per_rank = dctx.gather(per_view_seconds)  # also the barrier: every depth map is written now
-    times["depth"] = time.perf_counter() - t0
-    if not dctx.is_main:
-        return {"rank": dctx.rank, "views_computed": len(per_view_seconds), "per_view_s": per_view_seconds,
-                "workspace": str(ws.root), "device": str(device)}
-    per_view_seconds = {k: s for d in per_rank for k, s in d.items()}
+    return per_view_seconds, len(done)
 
-    # 4. fusion -------------------------------------------------------------------------------
-    t0 = time.perf_counter()
-    W = max(v.size[0] for v in views)
-    H = max(v.size[1] for v in views)
+
+def _fuse(cfg: ReconstructConfig, inp: _Inputs, work: _Work) -> FusedCloud:
+    """Fuse the depth maps of the workspace (rank 0): the cloud (.ply, .ply.vis), the geometric
+    depth and normal maps, the previews."""
+    views, ws, device = work.views, work.ws, inp.device
+    W, H = work.grid
     depths = torch.zeros(len(views), H, W)
     confs = torch.zeros(len(views), H, W)
     imgs = torch.zeros(len(views), 3, H, W)
@@ -221,12 +293,10 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
         w, h = v.size
         depths[i, :h, :w] = torch.from_numpy(d)
         confs[i, :h, :w] = torch.from_numpy(c)
-        imgs[i, :, :h, :w] = estimator.image(i)
-    Ks = torch.tensor(np.stack([v.K for v in views]))
-    Rs = torch.tensor(np.stack([v.R for v in views]))
-    ts = torch.tensor(np.stack([v.t for v in views]))
-    cloud = fuse_point_cloud(depths.to(device), Ks.to(device), Rs.to(device), ts.to(device), imgs, plan.sources,
-                             fusion_cfg, confs.to(device) if cfg.min_confidence is not None else None)
+        imgs[i, :, :h, :w] = work.estimator.image(i)
+    Ks, Rs, ts = (torch.tensor(np.stack([getattr(v, a) for v in views])).to(device) for a in ("K", "R", "t"))
+    cloud = fuse_point_cloud(depths.to(device), Ks, Rs, ts, imgs, inp.plan.sources, inp.fusion,
+                             confs.to(device) if cfg.min_confidence is not None else None)
     for i, v in enumerate(views):
         w, h = v.size
         geo = np.ascontiguousarray(cloud.fused_depths[i, :h, :w], np.float32)
@@ -240,32 +310,4 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
     cfg.out.parent.mkdir(parents=True, exist_ok=True)
     write_point_cloud(cfg.out, cloud.xyz, normals=cloud.normals, rgb=cloud.rgb)
     write_vis(cfg.out.with_name(cfg.out.name + ".vis"), cloud.visibility)
-    times["fusion"] = time.perf_counter() - t0
-    times["total"] = time.perf_counter() - t_start
-
-    diag = cloud.diagnostics
-    summary = {
-        "views": len(views), "views_computed": len(per_view_seconds), "views_resumed": skipped,
-        "points": len(cloud), "cloud": str(cfg.out), "workspace": str(ws.root),
-        "size": [W, H], "device": str(device), "dtype": cfg.dtype, "backend": ops.resolved_backend(cfg.backend),
-        "times_s": times, "per_view_s": per_view_seconds,
-        "ranks": {"world_size": dctx.world_size, "backend": dctx.backend,
-                  "views_per_rank": [len(d) for d in per_rank]},
-        "fusion": {"config": fusion_cfg.__dict__, "diagnostics": diag.to_dict(), "explanation": diag.explain(fusion_cfg)},
-    }
-    atomic_write_text(ws.root / "ibmvs_summary.json", json.dumps(summary, indent=1, default=str))
-    mean_view = np.mean(list(per_view_seconds.values())) if per_view_seconds else 0.0
-    log(f"ibmvs: {len(cloud)} points from {len(views)} views -> {cfg.out} "
-        f"(depth {times['depth']:.1f} s, {mean_view:.2f} s/view; fusion {times['fusion']:.1f} s; total {times['total']:.1f} s)")
-    kept_share = diag.kept / max(diag.valid_pixels, 1)
-    if kept_share < 0.05:
-        log(f"warning: {diag.explain(fusion_cfg)}")
-    return summary
-
-
-class _null:
-    def __enter__(self):
-        return None
-
-    def __exit__(self, *exc):
-        return False
+    return cloud

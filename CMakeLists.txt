@@ -1,7 +1,7 @@
 # CMake build of the ibmvs kernels (csrc/) for IDEs and the stand-alone C++ test.
 #
 # The Python module itself is built by setup.py (`pip install .`) or JIT-compiled on first use by
-# ibmvs/ops/_ext.py; this builds the same kernel sources as a library plus `ibmvs_test_cpu`:
+# ibmvs/ops/_loader.py; this builds the same kernel sources as a library plus `ibmvs_test_cpu`:
 #
 #   cmake -S . -B build/cmake -DCMAKE_PREFIX_PATH="$(python -c 'import torch;print(torch.utils.cmake_prefix_path)')"
 #   cmake --build build/cmake -j2 && ctest --test-dir build/cmake --output-on-failure

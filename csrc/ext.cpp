@@ -1,6 +1,6 @@
 // Python bindings of the compiled ops. Built as `ibmvs._C` by setup.py or, on first use, as a
-// JIT module by ibmvs/ops/_ext.py; the wrappers there add the argument checks with Python-level
-// messages and the autograd functions.
+// JIT module by ibmvs/ops/_loader.py; the wrappers of ibmvs/ops/_ext.py add the argument checks
+// with Python-level messages and the autograd functions.
 #include <torch/extension.h>
 #include <torch/version.h>
 
@@ -11,7 +11,7 @@
 #include "cuda_emulation.h"
 #endif
 
-// setup.py defines IBMVS_SOURCE_DIGEST (x + digest of csrc/) so that ibmvs/ops/_ext.py can tell a
+// setup.py defines IBMVS_SOURCE_DIGEST (x + digest of csrc/) so that ibmvs/ops/_loader.py can tell a
 // stale prebuilt module from a current one; JIT builds are keyed by their cache folder instead.
 #define IBMVS_STRINGIFY2(x) #x
 #define IBMVS_STRINGIFY(x) IBMVS_STRINGIFY2(x)

@@ -294,7 +294,9 @@ def _fuse(cfg: ReconstructConfig, inp: _Inputs, work: _Work) -> FusedCloud:
         depths[i, :h, :w] = torch.from_numpy(d)
         confs[i, :h, :w] = torch.from_numpy(c)
         imgs[i, :, :h, :w] = work.estimator.image(i)
-    Ks, Rs, ts = (torch.tensor(np.stack([getattr(v, a) for v in views])).to(device) for a in ("K", "R", "t"))
+    Ks = torch.tensor(np.stack([v.K for v in views]), device=device)
+    Rs = torch.tensor(np.stack([v.R for v in views]), device=device)
+    ts = torch.tensor(np.stack([v.t for v in views]), device=device)
     cloud = fuse_point_cloud(depths.to(device), Ks, Rs, ts, imgs, inp.plan.sources, inp.fusion,
                              confs.to(device) if cfg.min_confidence is not None else None)
     for i, v in enumerate(views):

@@ -7,6 +7,7 @@ from ibmvs.errors import InputError
 
 
 def is_blended_scene(p: Path) -> bool:
+    """Whether ``p`` is one BlendedMVS scene (``cams/pair.txt`` and ``blended_images/``)."""
     return (p / "cams" / "pair.txt").is_file() and (p / "blended_images").is_dir()
 
 

@@ -23,6 +23,53 @@ def _stage_of(name: str) -> str:
     return "other"
 
 
+class _TrafficHooks:
+    """Forward hooks that add up the per-layer minimum traffic (elements) and the deformable FLOPs."""
+
+    def __init__(self, leaves: dict[str, torch.nn.Module]):
+        from ibmvs.model.layers import EpipolarDeformConv
+
+        self._deform = EpipolarDeformConv
+        self.elements: dict[str, int] = {}
+        self.weight_elements = 0
+        self.deform_analytic = 0.0
+        conv_types = (torch.nn.Conv2d, torch.nn.ConvTranspose2d, EpipolarDeformConv)
+        self._handles = [m.register_forward_hook(self._hook(n)) for n, m in leaves.items()
+                         if isinstance(m, conv_types)]
+
+    def _add(self, key: str, n: int) -> None:
+        self.elements[key] = self.elements.get(key, 0) + n
+
+    def _hook(self, name: str):
+        def fn(module, inputs, output):
+            self.weight_elements += sum(p.numel() for p in module.parameters(recurse=False))
+            n = output.numel() + inputs[0].numel()
+            deform = isinstance(module, self._deform)
+            if deform:
+                n += inputs[1].numel()
+                self.deform_analytic += 2.0 * module.weight.numel() * output.numel() / output.shape[1]
+            self._add(_stage_of(name), n)
+            if deform:
+                self._add("sampling", n)
+        return fn
+
+    def remove(self) -> None:
+        for h in self._handles:
+            h.remove()
+
+
+def _proxy_inputs(W: int, H: int, sources: int, device: torch.device):
+    """Random images and a sideways-moving camera rig at ``W x H``: ``(ref, src, cams)``."""
+    g = torch.Generator().manual_seed(0)
+    ref = torch.rand(1, 3, H, W, generator=g).to(device)
+    src = torch.rand(1, sources, 3, H, W, generator=g).to(device)
+    K = torch.tensor([[0.8 * W, 0.0, W / 2], [0.0, 0.8 * W, H / 2], [0.0, 0.0, 1.0]])
+    R = torch.eye(3).expand(1, sources, 3, 3).contiguous()
+    t = torch.stack([torch.tensor([0.1 * (s + 1), 0.02, 0.0]) for s in range(sources)])[None]
+    cams = ViewCameras(K[None].to(device), K.expand(1, sources, 3, 3).contiguous().to(device), R.to(device), t.to(device))
+    return ref, src, cams
+
+
 @torch.inference_mode()
 def count_view_work(model: IBMVS, sources: int = 4, iters: int = 9, proxy: tuple[int, int] = (128, 96),
                     device: torch.device | str = "cpu") -> dict:
@@ -64,35 +111,9 @@ def count_view_work(model: IBMVS, sources: int = 4, iters: int = 9, proxy: tuple
         raise ValueError(f"proxy size must be a multiple of 16, got {W}x{H}")
     device = torch.device(device)
     px = W * H
-    root = type(model).__name__
     leaves = {name: m for name, m in model.named_modules() if name and not any(True for _ in m.children())}
-    elements = {}
-    weight_elements = [0]
-    deform_analytic = [0.0]
-
-    def hook(name):
-        def fn(module, inputs, output):
-            weight_elements[0] += sum(p.numel() for p in module.parameters(recurse=False))
-            n = output.numel()
-            if isinstance(module, EpipolarDeformConv):
-                n += inputs[0].numel() + inputs[1].numel()
-                deform_analytic[0] += 2.0 * module.weight.numel() * output.numel() / output.shape[1]
-            else:
-                n += inputs[0].numel()
-            elements[_stage_of(name)] = elements.get(_stage_of(name), 0) + n
-            if isinstance(module, EpipolarDeformConv):
-                elements["sampling"] = elements.get("sampling", 0) + n
-        return fn
-
-    conv_types = (torch.nn.Conv2d, torch.nn.ConvTranspose2d, EpipolarDeformConv)
-    handles = [m.register_forward_hook(hook(n)) for n, m in leaves.items() if isinstance(m, conv_types)]
-    g = torch.Generator().manual_seed(0)
-    ref = torch.rand(1, 3, H, W, generator=g).to(device)
-    src = torch.rand(1, sources, 3, H, W, generator=g).to(device)
-    K = torch.tensor([[0.8 * W, 0.0, W / 2], [0.0, 0.8 * W, H / 2], [0.0, 0.0, 1.0]])
-    R = torch.eye(3).expand(1, sources, 3, 3).contiguous()
-    t = torch.stack([torch.tensor([0.1 * (s + 1), 0.02, 0.0]) for s in range(sources)])[None]
-    cams = ViewCameras(K[None].to(device), K.expand(1, sources, 3, 3).contiguous().to(device), R.to(device), t.to(device))
+    ref, src, cams = _proxy_inputs(W, H, sources, device)
+    traffic = _TrafficHooks(leaves)
     old_backend = ops.get_backend()
     ops.set_backend("torch")
     counter = FlopCounterMode(display=False)
@@ -101,9 +122,10 @@ def count_view_work(model: IBMVS, sources: int = 4, iters: int = 9, proxy: tuple
             model(ref, src, cams, torch.tensor([1.0], device=device), torch.tensor([10.0], device=device), iters)
     finally:
         ops.set_backend(old_backend)
-        for h in handles:
-            h.remove()
+        traffic.remove()
+
     counts = counter.get_flop_counts()
+    root = type(model).__name__
     total = float(counter.get_total_flops())
     by_stage, deform_counted = {}, 0.0
     for name, m in leaves.items():
@@ -114,21 +136,21 @@ def count_view_work(model: IBMVS, sources: int = 4, iters: int = 9, proxy: tuple
             deform_counted += flops
     by_stage["sampling"] = deform_counted
     by_stage["other"] = by_stage.get("other", 0.0) + total - sum(v for k, v in by_stage.items() if k not in ("sampling", "other"))
-    seen = deform_analytic[0] > 0 and abs(deform_counted - deform_analytic[0]) <= 0.01 * deform_analytic[0]
+    deform_analytic = traffic.deform_analytic
+    seen = deform_analytic > 0 and abs(deform_counted - deform_analytic) <= 0.01 * deform_analytic
     if not seen:  # the counter missed (part of) the deformable contraction: add the analytic figure
-        total += deform_analytic[0] - deform_counted
-    update = iters * (2 + 2 * sources) * px
-    elements["update"] = update
+        total += deform_analytic - deform_counted
+    elements = dict(traffic.elements, update=iters * (2 + 2 * sources) * px)
     return {
         "proxy": [W, H], "sources": sources, "iters": iters,
         "flops_per_pixel": total / px,
         "flops_per_pixel_by_stage": {k: v / px for k, v in by_stage.items()},
         "deform_flops_per_pixel_counted": deform_counted / px,
-        "deform_flops_per_pixel_analytic": deform_analytic[0] / px,
+        "deform_flops_per_pixel_analytic": deform_analytic / px,
         "deform_seen_by_counter": bool(seen),
         "elements_per_pixel": sum(v for k, v in elements.items() if k != "sampling") / px,
         "elements_per_pixel_by_stage": {k: v / px for k, v in elements.items()},
-        "weight_elements_per_view": weight_elements[0],
+        "weight_elements_per_view": traffic.weight_elements,
     }
 
 

@@ -144,20 +144,10 @@ def fuse_point_cloud(
         n_cam = n_cam.reshape(-1, 3)[idx].detach().to("cpu", torch.float64)
         normals.append((n_cam @ R64[r]).numpy().astype(np.float32))  # rows: (R^T n)^T = n^T R
 
-        img = images[r].reshape(3, -1)[:, idx.to(images.device)].T.detach().cpu()
-        if img.dtype == torch.uint8:
-            rgb.append(img.numpy())
-        else:
-            rgb.append((img.double().clamp(0, 1) * 255).round().to(torch.uint8).numpy())
-
-        # visibility rows: [r, agreeing sources...] in neighbour order
-        agree = view.agree.reshape(len(view.sources), -1)[:, idx].T.cpu().numpy()  # [n, S]
-        table = np.empty((len(idx), 1 + len(view.sources)), dtype=np.uint32)
-        table[:, 0] = r
-        table[:, 1:] = np.asarray(view.sources, dtype=np.uint32)
-        keep = np.concatenate([np.ones((len(idx), 1), dtype=bool), agree], 1)
-        vis_rows.append(table[keep])
-        vis_counts.append(keep.sum(1))
+        rgb.append(_colours(images[r], idx))
+        rows, counts = _visibility_rows(r, view.sources, view.agree, idx)
+        vis_rows.append(rows)
+        vis_counts.append(counts)
 
         masks.append(view.mask.cpu().numpy())
         fused_maps.append(view.fused_depth.detach().cpu().numpy().astype(np.float32))
@@ -175,6 +165,28 @@ def fuse_point_cloud(
         points_per_view=np.asarray(per_view, dtype=np.int64),
         diagnostics=FusionDiagnostics.total(diags),
     )
+
+
+def _colours(image: torch.Tensor, idx: torch.Tensor) -> np.ndarray:
+    """``[n, 3]`` uint8 colours of the pixels ``idx`` (flat) of ``image`` ``[3, H, W]`` (uint8 or float in [0, 1])."""
+    img = image.reshape(3, -1)[:, idx.to(image.device)].T.detach().cpu()
+    if img.dtype == torch.uint8:
+        return img.numpy()
+    return (img.double().clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+
+
+def _visibility_rows(r: int, sources: Sequence[int], agree: torch.Tensor, idx: torch.Tensor) -> Tuple[np.ndarray, np.ndarray]:
+    """Visibility of the kept pixels ``idx`` of view ``r``: ``[r, agreeing sources...]`` in neighbour order.
+
+    ``agree`` is ``[S, H, W]`` bool (source ``s`` agrees at the pixel). Returns the rows
+    concatenated (uint32) and their lengths ``[n]``.
+    """
+    agree = agree.reshape(len(sources), -1)[:, idx].T.cpu().numpy()  # [n, S]
+    table = np.empty((len(idx), 1 + len(sources)), dtype=np.uint32)
+    table[:, 0] = r
+    table[:, 1:] = np.asarray(sources, dtype=np.uint32)
+    keep = np.concatenate([np.ones((len(idx), 1), dtype=bool), agree], 1)
+    return table[keep], keep.sum(1)
 
 
 def _as_float(d: torch.Tensor) -> torch.Tensor:

@@ -7,6 +7,7 @@ random scene scale, so the scenes have no fixed metric size.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 
@@ -197,12 +198,37 @@ def _rect_gap(x, y, r, zone) -> float:
     return math.hypot(dx, dy) - r
 
 
-def room_layout(g: torch.Generator):
-    """A room (half extents ``X, Y``, height ``2 Z``, floor at z = 0) with furniture; the cameras
-    stay in a zone near the wall y = -Y and look into the room (ETH3D-like)."""
-    s = rs.log_uniform_f(g, *SCALE_RANGE)
-    X, Y, Z = rs.uniform_f(g, 2.0, 4.0) * s, rs.uniform_f(g, 2.0, 4.0) * s, rs.uniform_f(g, 1.2, 1.7) * s
-    sb = SceneBuilder(g, s)
+@dataclass
+class _Room:
+    """What the parts of a room layout share while it is drawn (half extents ``X, Y``, height ``2 Z``)."""
+
+    g: torch.Generator
+    sb: SceneBuilder
+    s: float
+    X: float
+    Y: float
+    Z: float
+    #: ``(x0, x1, y0, y1)``: the camera zone near the wall y = -Y
+    zone: tuple[float, float, float, float]
+
+    def place(self, radius: float, tries: int = 25, near: bool = False):
+        """Floor position ``(x, y)`` of a footprint of ``radius`` clear of the camera zone and the walls, or None."""
+        g, zone = self.g, self.zone
+        margin = 0.15 * self.s
+        for _ in range(tries):
+            if near:  # just beyond the camera zone: strong occlusions, large depth ratios
+                x = rs.uniform_f(g, zone[0], zone[1])
+                y = zone[3] + radius + rs.uniform_f(g, 0.1, 0.8) * self.s
+            else:
+                x = rs.uniform_f(g, -self.X + radius, self.X - radius)
+                y = rs.uniform_f(g, -self.Y + radius, self.Y - radius)
+            if _rect_gap(x, y, radius, zone) > margin and abs(x) + radius < self.X and abs(y) + radius < self.Y:
+                return x, y
+        return None
+
+
+def _room_shell(g: torch.Generator, sb: SceneBuilder, s: float, X: float, Y: float, Z: float) -> None:
+    """The walls, floor and ceiling (the ceiling or the far wall sometimes left open)."""
     wall = sb.material(0.3 * s, weights=(0.5, 0.2, 0.15, 0.15))
     wall2 = wall if rs.bernoulli(g, 0.6) else sb.material(0.3 * s, weights=(0.4, 0.2, 0.2, 0.2))
     floor = sb.material(0.2 * s, weights=(0.1, 0.3, 0.3, 0.3))
@@ -214,38 +240,32 @@ def room_layout(g: torch.Generator):
         open_faces.append(3)  # no far wall
     sb.box(_vec(0, 0, Z), _EYE.clone(), _vec(X, Y, Z), [wall, wall, wall2, wall2, floor, ceiling], open_faces, casts_shadow=False)
 
-    zy0 = -Y + 0.3 * s
-    zone = (-0.6 * X, 0.6 * X, zy0, zy0 + rs.uniform_f(g, 0.3, 0.6) * Y)
-    margin = 0.15 * s
 
-    def place(radius, tries=25, near=False):
-        for _ in range(tries):
-            if near:  # just beyond the camera zone: strong occlusions, large depth ratios
-                x = rs.uniform_f(g, zone[0], zone[1])
-                y = zone[3] + radius + rs.uniform_f(g, 0.1, 0.8) * s
-            else:
-                x = rs.uniform_f(g, -X + radius, X - radius)
-                y = rs.uniform_f(g, -Y + radius, Y - radius)
-            if _rect_gap(x, y, radius, zone) > margin and abs(x) + radius < X and abs(y) + radius < Y:
-                return x, y
-        return None
-
-    tops = []  # (x, y, z) of free tops for small objects
+def _room_furniture(room: _Room) -> list[tuple[float, float, float, float]]:
+    """Boxes (cupboards, tables) and columns; returns the boxes' tops ``(x, y, z, half size)``."""
+    g, sb, s, Z = room.g, room.sb, room.s, room.Z
+    tops = []
     for _ in range(rs.randint(g, 3, 8)):
         hx, hy = rs.uniform_f(g, 0.2, 0.8) * s, rs.uniform_f(g, 0.2, 0.8) * s
         h = min(rs.uniform_f(g, 0.3, 2.0) * s, 2 * Z - 0.2 * s)
-        xy = place(math.hypot(hx, hy))
+        xy = room.place(math.hypot(hx, hy))
         if xy is None:
             continue
         sb.box(_vec(xy[0], xy[1], h / 2), rs.rotation_z(rs.uniform_f(g, 0, math.pi)), _vec(hx, hy, h / 2), sb.material(0.15 * s))
         tops.append((xy[0], xy[1], h, min(hx, hy)))
     for i in range(rs.randint(g, 1, 4)):
         r = rs.uniform_f(g, 0.1, 0.4) * s
-        xy = place(r, near=(i == 0 and rs.bernoulli(g, 0.7)))
+        xy = room.place(r, near=(i == 0 and rs.bernoulli(g, 0.7)))
         if xy is None:
             continue
         h = 2 * Z if rs.bernoulli(g, 0.4) else rs.uniform_f(g, 0.3, 1.5) * s
         sb.cylinder(_vec(xy[0], xy[1], h / 2), _EYE.clone(), r, h / 2, sb.material(0.1 * s))
+    return tops
+
+
+def _room_small_objects(room: _Room, tops: list[tuple[float, float, float, float]]) -> None:
+    """Spheres and blobs on the furniture's tops or on the floor."""
+    g, sb, s = room.g, room.sb, room.s
     for _ in range(rs.randint(g, 0, 3)):
         kind = 0 if rs.bernoulli(g, 0.6) else 3
         if tops and rs.bernoulli(g, 0.6):
@@ -254,21 +274,32 @@ def room_layout(g: torch.Generator):
             _add_solid(sb, g, kind, _vec(x, y, h + r * 0.9), r, r * 0.3)
         else:
             r = rs.uniform_f(g, 0.15, 0.5) * s
-            xy = place(r)
+            xy = room.place(r)
             if xy is not None:
                 _add_solid(sb, g, kind, _vec(xy[0], xy[1], r), r, r * 0.3)
-    if rs.bernoulli(g, 0.6):  # a bumpy rug on the floor, or a relief on a side wall
-        half = rs.uniform(g, 0.5, 1.5, (2,)) * s
-        amp = rs.uniform_f(g, 0.02, 0.08) * s
-        xy = place(float(half.norm()))
-        if xy is not None and rs.bernoulli(g, 0.6):
-            sb.heightfield(_vec(xy[0], xy[1], amp + 0.01 * s), rs.rotation_z(rs.uniform_f(g, 0, math.pi)), half, amp, sb.material(0.1 * s))
-        else:
-            side = 1.0 if rs.bernoulli(g, 0.5) else -1.0
-            frame = torch.stack([_vec(0, -side, 0), _vec(0, 0, 1), _vec(-side, 0, 0)], dim=1)  # local z faces the room
-            half = torch.minimum(half, _vec(Y * 0.8, Z * 0.8))
-            sb.heightfield(_vec(side * (X - amp - 0.01 * s), rs.uniform_f(g, 0, 0.5) * Y, Z), frame, half, amp, sb.material(0.1 * s))
-    for _ in range(rs.randint(g, 0, 3)):  # posters on the far wall or side walls
+
+
+def _room_relief(room: _Room) -> None:
+    """Sometimes a bumpy rug on the floor, or a relief on a side wall."""
+    g, sb, s, X, Y, Z = room.g, room.sb, room.s, room.X, room.Y, room.Z
+    if not rs.bernoulli(g, 0.6):
+        return
+    half = rs.uniform(g, 0.5, 1.5, (2,)) * s
+    amp = rs.uniform_f(g, 0.02, 0.08) * s
+    xy = room.place(float(half.norm()))
+    if xy is not None and rs.bernoulli(g, 0.6):
+        sb.heightfield(_vec(xy[0], xy[1], amp + 0.01 * s), rs.rotation_z(rs.uniform_f(g, 0, math.pi)), half, amp, sb.material(0.1 * s))
+    else:
+        side = 1.0 if rs.bernoulli(g, 0.5) else -1.0
+        frame = torch.stack([_vec(0, -side, 0), _vec(0, 0, 1), _vec(-side, 0, 0)], dim=1)  # local z faces the room
+        half = torch.minimum(half, _vec(Y * 0.8, Z * 0.8))
+        sb.heightfield(_vec(side * (X - amp - 0.01 * s), rs.uniform_f(g, 0, 0.5) * Y, Z), frame, half, amp, sb.material(0.1 * s))
+
+
+def _room_posters(room: _Room) -> None:
+    """Up to three posters on the far wall or the side walls."""
+    g, sb, s, X, Y, Z = room.g, room.sb, room.s, room.X, room.Y, room.Z
+    for _ in range(rs.randint(g, 0, 3)):
         wall_id = rs.randint(g, 0, 2)
         hw, hh = rs.uniform_f(g, 0.3, 1.0) * s, rs.uniform_f(g, 0.3, 0.8) * s
         zc = rs.uniform_f(g, hh + 0.2 * s, 2 * Z - hh - 0.1 * s) if 2 * Z > 2 * hh + 0.3 * s else Z
@@ -280,6 +311,21 @@ def room_layout(g: torch.Generator):
             side = 1.0 if wall_id == 1 else -1.0
             frame = torch.stack([_vec(0, -side, 0), _vec(0, 0, 1), _vec(-side, 0, 0)], dim=1)
             sb.rect(_vec(side * (X - 0.01 * s), rs.uniform_f(g, -Y + hw, Y - hw), zc), frame, _vec(hw, hh), mat)
+
+
+def room_layout(g: torch.Generator):
+    """A room (half extents ``X, Y``, height ``2 Z``, floor at z = 0) with furniture; the cameras
+    stay in a zone near the wall y = -Y and look into the room (ETH3D-like)."""
+    s = rs.log_uniform_f(g, *SCALE_RANGE)
+    X, Y, Z = rs.uniform_f(g, 2.0, 4.0) * s, rs.uniform_f(g, 2.0, 4.0) * s, rs.uniform_f(g, 1.2, 1.7) * s
+    sb = SceneBuilder(g, s)
+    _room_shell(g, sb, s, X, Y, Z)
+    zy0 = -Y + 0.3 * s
+    zone = (-0.6 * X, 0.6 * X, zy0, zy0 + rs.uniform_f(g, 0.3, 0.6) * Y)
+    room = _Room(g, sb, s, X, Y, Z, zone)
+    _room_small_objects(room, _room_furniture(room))
+    _room_relief(room)
+    _room_posters(room)
 
     sky = rs.random_color(g, sat=(0.0, 0.4), val=(0.5, 0.9)) if rs.bernoulli(g, 0.5) else torch.zeros(3, dtype=_F64)
     scene = sb.build(_light(g, (30.0, 80.0)), rs.uniform_f(g, 0.25, 0.5), sky)

@@ -11,6 +11,7 @@ import torch
 from ibmvs import ops
 from ibmvs.bench.timing import ViewTimer, release_memory
 from ibmvs.model import IBMVS, ViewCameras
+from ibmvs.model.layers import EpipolarDeformConv
 
 
 def _stage_of(name: str) -> str:
@@ -27,9 +28,6 @@ class _TrafficHooks:
     """Forward hooks that add up the per-layer minimum traffic (elements) and the deformable FLOPs."""
 
     def __init__(self, leaves: dict[str, torch.nn.Module]):
-        from ibmvs.model.layers import EpipolarDeformConv
-
-        self._deform = EpipolarDeformConv
         self.elements: dict[str, int] = {}
         self.weight_elements = 0
         self.deform_analytic = 0.0
@@ -44,7 +42,7 @@ class _TrafficHooks:
         def fn(module, inputs, output):
             self.weight_elements += sum(p.numel() for p in module.parameters(recurse=False))
             n = output.numel() + inputs[0].numel()
-            deform = isinstance(module, self._deform)
+            deform = isinstance(module, EpipolarDeformConv)
             if deform:
                 n += inputs[1].numel()
                 self.deform_analytic += 2.0 * module.weight.numel() * output.numel() / output.shape[1]
@@ -103,8 +101,6 @@ def count_view_work(model: IBMVS, sources: int = 4, iters: int = 9, proxy: tuple
         "elements_per_pixel_by_stage", "weight_elements_per_view", "proxy", "sources", "iters"}``
     """
     from torch.utils.flop_counter import FlopCounterMode
-
-    from ibmvs.model.layers import EpipolarDeformConv
 
     W, H = proxy
     if W % 16 or H % 16:

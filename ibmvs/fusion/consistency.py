@@ -111,9 +111,8 @@ def _iter_views(depths, K, K_inv, R64, t64, neighbours, cfg, confidences):
         d_r = torch.where(valid, d_r, torch.ones_like(d_r))  # placeholder where invalid (never used)
         tested = valid
         if cfg.confidence_threshold is not None:
-            conf = confidences[r].reshape(-1)
-            tested = valid & (conf >= cfg.confidence_threshold)
-        X_r = backproject(uv, d_r.unsqueeze(0), K_inv[r : r + 1])  # [1, N, 3]
+            tested = valid & (confidences[r].reshape(-1) >= cfg.confidence_threshold)
+        X_r = backproject(uv, d_r.unsqueeze(0), K_inv[r : r + 1])  # [1, N, 3]  step 1
 
         zeros = torch.zeros(H * W, dtype=torch.int32, device=device)
         n_vis, n_rep, n_dep, n_agree = zeros.clone(), zeros.clone(), zeros.clone(), zeros.clone()
@@ -121,17 +120,9 @@ def _iter_views(depths, K, K_inv, R64, t64, neighbours, cfg, confidences):
         agree = torch.zeros((len(srcs), H * W), dtype=torch.bool, device=device)
         pair_counts = torch.zeros(4, dtype=torch.int64, device=device)  # not visible, reproj, depth, agree
         for k, s in enumerate(srcs):
-            R_sr, t_sr = relative_pose(R64[r], t64[r], R64[s], t64[s])
-            R_rs, t_rs = relative_pose(R64[s], t64[s], R64[r], t64[r])
-            R_sr, t_sr, R_rs, t_rs = (a.to(device=device, dtype=dtype).unsqueeze(0) for a in (R_sr, t_sr, R_rs, t_rs))
-            uv_s, z_s = project(transform(X_r, R_sr, t_sr), K[s : s + 1])  # step 2
-            d_s, ok_s = sample_depth(depths[s], uv_s[0], cfg.interpolation, edge_step[s])  # step 3
-            X_back = transform(backproject(uv_s, d_s.unsqueeze(0), K_inv[s : s + 1]), R_rs, t_rs)  # step 4
-            uv_back, z_back = project(X_back, K[r : r + 1])
-            uv_back, z_back = uv_back[0], z_back[0]
-            visible = tested & (z_s[0] > 0) & ok_s & (z_back > 0)
-            reproj_ok = visible & ((uv_back - uv[0]).norm(dim=-1) < cfg.reproj_error)  # step 5
-            depth_ok = visible & ((z_back - d_r).abs() < cfg.rel_depth_error * d_r)
+            pose = _pair_poses(R64, t64, r, s, device, dtype)
+            z_back, visible, reproj_ok, depth_ok = _check_pair(X_r, uv[0], d_r, tested, depths[s], K, K_inv, r, s,
+                                                               pose, cfg, edge_step[s])
             a = reproj_ok & depth_ok
             agree[k] = a
             n_vis += visible.int()
@@ -142,29 +133,64 @@ def _iter_views(depths, K, K_inv, R64, t64, neighbours, cfg, confidences):
             pair_counts += torch.stack([(tested & ~visible).sum(), (visible & ~reproj_ok).sum(),
                                         (visible & ~depth_ok).sum(), a.sum()])
 
-        S_g = cfg.min_consistent_views
-        mask = tested & (n_agree >= S_g)
+        mask = tested & (n_agree >= cfg.min_consistent_views)
         fused = torch.where(mask, depth_sum / (1 + n_agree).to(dtype), torch.zeros_like(d_r))
-        rejected = tested & ~mask
-        not_visible = rejected & (n_vis < S_g)
-        rest = rejected & ~not_visible
-        reproj_binding = rest & (n_dep >= S_g) & (n_rep < S_g)
-        depth_binding = rest & (n_rep >= S_g) & (n_dep < S_g)
-        pixel_counts = torch.stack([
-            (~valid).sum(), (valid & ~tested).sum(), not_visible.sum(), reproj_binding.sum(),
-            depth_binding.sum(), (rest & ~reproj_binding & ~depth_binding).sum(), mask.sum(),
-        ])
-        c = pixel_counts.tolist()
-        p = pair_counts.tolist()
-        diag = FusionDiagnostics(
-            total_pixels=H * W, invalid_depth=c[0], low_confidence=c[1], not_visible=c[2], reproj_error=c[3],
-            depth_error=c[4], reproj_and_depth_error=c[5], kept=c[6],
-            pairs_tested=len(srcs) * int(tested.sum()), pairs_not_visible=p[0], pairs_reproj_fail=p[1],
-            pairs_depth_fail=p[2], pairs_agree=p[3], views_with_too_few_sources=int(len(srcs) < S_g),
-        )
+        diag = _view_diagnostics(valid, tested, mask, n_vis, n_rep, n_dep, pair_counts, len(srcs),
+                                 cfg.min_consistent_views)
         yield ViewConsistency(mask=mask.reshape(H, W), fused_depth=fused.reshape(H, W),
                               n_consistent=n_agree.reshape(H, W), agree=agree.reshape(len(srcs), H, W),
                               sources=srcs, diagnostics=diag)
+
+
+def _pair_poses(R64, t64, r: int, s: int, device, dtype):
+    """``(R_sr, t_sr, R_rs, t_rs)`` between views ``r`` and ``s``, combined in float64 and then cast,
+    each with a leading batch dimension of 1."""
+    R_sr, t_sr = relative_pose(R64[r], t64[r], R64[s], t64[s])
+    R_rs, t_rs = relative_pose(R64[s], t64[s], R64[r], t64[r])
+    return tuple(a.to(device=device, dtype=dtype).unsqueeze(0) for a in (R_sr, t_sr, R_rs, t_rs))
+
+
+def _check_pair(X_r, uv_r, d_r, tested, depth_s, K, K_inv, r: int, s: int, pose, cfg: FusionConfig,
+                edge_step_s: float):
+    """Steps 2-5 of the module docstring for reference ``r`` against source ``s``, every pixel.
+
+    ``X_r`` is ``[1, N, 3]``, ``uv_r`` ``[N, 2]``, ``d_r`` and ``tested`` ``[N]``, ``depth_s``
+    ``[H, W]``. Returns ``(z_back, visible, reproj_ok, depth_ok)``, each ``[N]``: the depth of the
+    round trip in ``r`` and the three per-pixel tests (``reproj_ok`` and ``depth_ok`` imply
+    ``visible``).
+    """
+    R_sr, t_sr, R_rs, t_rs = pose
+    uv_s, z_s = project(transform(X_r, R_sr, t_sr), K[s : s + 1])  # step 2
+    d_s, ok_s = sample_depth(depth_s, uv_s[0], cfg.interpolation, edge_step_s)  # step 3
+    X_back = transform(backproject(uv_s, d_s.unsqueeze(0), K_inv[s : s + 1]), R_rs, t_rs)  # step 4
+    uv_back, z_back = project(X_back, K[r : r + 1])
+    uv_back, z_back = uv_back[0], z_back[0]
+    visible = tested & (z_s[0] > 0) & ok_s & (z_back > 0)
+    reproj_ok = visible & ((uv_back - uv_r).norm(dim=-1) < cfg.reproj_error)  # step 5
+    depth_ok = visible & ((z_back - d_r).abs() < cfg.rel_depth_error * d_r)
+    return z_back, visible, reproj_ok, depth_ok
+
+
+def _view_diagnostics(valid, tested, mask, n_vis, n_rep, n_dep, pair_counts, n_sources: int,
+                      S_g: int) -> FusionDiagnostics:
+    """One view's counts: every pixel lands in exactly one reason (the first that applies), and
+    ``pair_counts`` (not visible, reprojection fail, depth fail, agree) are over source pairs."""
+    rejected = tested & ~mask
+    not_visible = rejected & (n_vis < S_g)
+    rest = rejected & ~not_visible
+    reproj_binding = rest & (n_dep >= S_g) & (n_rep < S_g)
+    depth_binding = rest & (n_rep >= S_g) & (n_dep < S_g)
+    c = torch.stack([
+        (~valid).sum(), (valid & ~tested).sum(), not_visible.sum(), reproj_binding.sum(),
+        depth_binding.sum(), (rest & ~reproj_binding & ~depth_binding).sum(), mask.sum(),
+    ]).tolist()
+    p = pair_counts.tolist()
+    return FusionDiagnostics(
+        total_pixels=valid.numel(), invalid_depth=c[0], low_confidence=c[1], not_visible=c[2], reproj_error=c[3],
+        depth_error=c[4], reproj_and_depth_error=c[5], kept=c[6],
+        pairs_tested=n_sources * int(tested.sum()), pairs_not_visible=p[0], pairs_reproj_fail=p[1],
+        pairs_depth_fail=p[2], pairs_agree=p[3], views_with_too_few_sources=int(n_sources < S_g),
+    )
 
 
 def sample_depth(depth: torch.Tensor, uv: torch.Tensor, interpolation: str = "inverse_depth",

@@ -121,8 +121,9 @@ def _iter_views(depths, K, K_inv, R64, t64, neighbours, cfg, confidences):
         pair_counts = torch.zeros(4, dtype=torch.int64, device=device)  # not visible, reproj, depth, agree
         for k, s in enumerate(srcs):
             pose = _pair_poses(R64, t64, r, s, device, dtype)
-            z_back, visible, reproj_ok, depth_ok = _check_pair(X_r, uv[0], d_r, tested, depths[s], K, K_inv, r, s,
-                                                               pose, cfg, edge_step[s])
+            z_back, visible, reproj_ok, depth_ok = _check_pair(X_r, uv[0], d_r, tested, depths[s], K[r : r + 1],
+                                                               K[s : s + 1], K_inv[s : s + 1], pose, cfg,
+                                                               edge_step[s])
             a = reproj_ok & depth_ok
             agree[k] = a
             n_vis += visible.int()
@@ -150,20 +151,20 @@ def _pair_poses(R64, t64, r: int, s: int, device, dtype):
     return tuple(a.to(device=device, dtype=dtype).unsqueeze(0) for a in (R_sr, t_sr, R_rs, t_rs))
 
 
-def _check_pair(X_r, uv_r, d_r, tested, depth_s, K, K_inv, r: int, s: int, pose, cfg: FusionConfig,
+def _check_pair(X_r, uv_r, d_r, tested, depth_s, K_r, K_s, K_inv_s, pose, cfg: FusionConfig,
                 edge_step_s: float):
-    """Steps 2-5 of the module docstring for reference ``r`` against source ``s``, every pixel.
+    """Steps 2-5 of the module docstring for a reference view ``r`` against a source ``s``, every pixel.
 
     ``X_r`` is ``[1, N, 3]``, ``uv_r`` ``[N, 2]``, ``d_r`` and ``tested`` ``[N]``, ``depth_s``
-    ``[H, W]``. Returns ``(z_back, visible, reproj_ok, depth_ok)``, each ``[N]``: the depth of the
-    round trip in ``r`` and the three per-pixel tests (``reproj_ok`` and ``depth_ok`` imply
-    ``visible``).
+    ``[H, W]``; ``K_r``, ``K_s`` and ``K_inv_s`` are ``[1, 3, 3]``. Returns
+    ``(z_back, visible, reproj_ok, depth_ok)``, each ``[N]``: the depth of the round trip in ``r``
+    and the three per-pixel tests (``reproj_ok`` and ``depth_ok`` imply ``visible``).
     """
     R_sr, t_sr, R_rs, t_rs = pose
-    uv_s, z_s = project(transform(X_r, R_sr, t_sr), K[s : s + 1])  # step 2
+    uv_s, z_s = project(transform(X_r, R_sr, t_sr), K_s)  # step 2
     d_s, ok_s = sample_depth(depth_s, uv_s[0], cfg.interpolation, edge_step_s)  # step 3
-    X_back = transform(backproject(uv_s, d_s.unsqueeze(0), K_inv[s : s + 1]), R_rs, t_rs)  # step 4
-    uv_back, z_back = project(X_back, K[r : r + 1])
+    X_back = transform(backproject(uv_s, d_s.unsqueeze(0), K_inv_s), R_rs, t_rs)  # step 4
+    uv_back, z_back = project(X_back, K_r)
     uv_back, z_back = uv_back[0], z_back[0]
     visible = tested & (z_s[0] > 0) & ok_s & (z_back > 0)
     reproj_ok = visible & ((uv_back - uv_r).norm(dim=-1) < cfg.reproj_error)  # step 5

@@ -131,19 +131,11 @@ def fuse_point_cloud(
 
     xyz, normals, rgb, vis_rows, vis_counts, masks, fused_maps, per_view, diags = [], [], [], [], [], [], [], [], []
     for r, view in enumerate(views):
-        mask = view.mask.reshape(-1)
-        idx = torch.nonzero(mask).squeeze(1)  # ascending: row-major order
-        idx_cpu = idx.cpu()
-        d = view.fused_depth.reshape(-1)[idx].detach().to("cpu", torch.float64)
-        # world point: X = R^T X_cam + C, X_cam = d K^-1 [u, v, 1]
-        X_cam = backproject(uv_all[idx_cpu].unsqueeze(0), d.unsqueeze(0), K_inv64[r : r + 1])
-        X = transform(X_cam, R64[r].T.unsqueeze(0), C64[r].unsqueeze(0))[0]
-        xyz.append(X.numpy().astype(np.float32))
-
-        n_cam = normals_from_depth(_as_float(depths[r]), K64[r], max_angle_deg=cfg.edge_angle_deg)
-        n_cam = n_cam.reshape(-1, 3)[idx].detach().to("cpu", torch.float64)
-        normals.append((n_cam @ R64[r]).numpy().astype(np.float32))  # rows: (R^T n)^T = n^T R
-
+        idx = torch.nonzero(view.mask.reshape(-1)).squeeze(1)  # ascending: row-major order
+        X, n = _world_points(view.fused_depth, depths[r], idx, uv_all, K64[r], K_inv64[r], R64[r], C64[r],
+                             cfg.edge_angle_deg)
+        xyz.append(X)
+        normals.append(n)
         rgb.append(_colours(images[r], idx))
         rows, counts = _visibility_rows(r, view.sources, view.agree, idx)
         vis_rows.append(rows)
@@ -165,6 +157,24 @@ def fuse_point_cloud(
         points_per_view=np.asarray(per_view, dtype=np.int64),
         diagnostics=FusionDiagnostics.total(diags),
     )
+
+
+def _world_points(fused_depth, depth, idx, uv_all, K64, K_inv64, R64, C64,
+                  edge_angle_deg: float) -> Tuple[np.ndarray, np.ndarray]:
+    """World points and normals, ``[n, 3]`` float32 each, of the kept pixels ``idx`` (flat) of one view.
+
+    ``fused_depth`` and ``depth`` (the unfiltered map the normals come from) are ``[H, W]``;
+    ``uv_all`` ``[H * W, 2]`` pixel centres and the view's ``K64``, ``K_inv64``, ``R64`` ``[3, 3]``
+    and camera centre ``C64`` ``[3]`` are float64 on the CPU, where the world transform is done.
+    """
+    d = fused_depth.reshape(-1)[idx].detach().to("cpu", torch.float64)
+    # world point: X = R^T X_cam + C, X_cam = d K^-1 [u, v, 1]
+    X_cam = backproject(uv_all[idx.cpu()].unsqueeze(0), d.unsqueeze(0), K_inv64.unsqueeze(0))
+    X = transform(X_cam, R64.T.unsqueeze(0), C64.unsqueeze(0))[0]
+    n_cam = normals_from_depth(_as_float(depth), K64, max_angle_deg=edge_angle_deg)
+    n_cam = n_cam.reshape(-1, 3)[idx].detach().to("cpu", torch.float64)
+    n_world = n_cam @ R64  # rows: (R^T n)^T = n^T R
+    return X.numpy().astype(np.float32), n_world.numpy().astype(np.float32)
 
 
 def _colours(image: torch.Tensor, idx: torch.Tensor) -> np.ndarray:

@@ -139,7 +139,7 @@ def bench_conv(rows, device, dtype, N, C, Cout, H, W, reps, warmup, with_referen
     flops_f, bytes_f, flops_b, bytes_b = conv_counts(N, C, Cout, H, W, H, W, elt)
     impls = [("ext", _ext.epipolar_deform_conv)] + ([("torch", ref.epipolar_deform_conv)] if with_reference else [])
     results = {}
-    if device.type == "cuda":  # the channels-last (NHWC) kernel, forward only (opt-in: IBMVS_NHWC_KERNEL)
+    if device.type == "cuda":  # the channels-last (NHWC) kernel, forward only (the CUDA default; IBMVS_NHWC_KERNEL=0 is off)
         os.environ["IBMVS_NHWC_KERNEL"] = "1"
         nhwc = dict(inp, src_feat=inp["src_feat"].contiguous(memory_format=torch.channels_last))
         with torch.no_grad():
@@ -209,7 +209,7 @@ def bench_update(rows, device, B, S, H, W, reps, warmup, copy_gbps, with_referen
         return lambda: _ext.hypothesis_update_fused(inv, masks, logits, step, "wnet", write_s, vectorize)
 
     cases = [("ext (H_next only)", ext_update(False, False), False), ("ext (H_next + H_s)", ext_update(True, False), True)]
-    if device.type == "cuda":  # the 4-pixels-per-thread variant (opt-in in the model: IBMVS_VEC_UPDATE)
+    if device.type == "cuda":  # the 4-pixels-per-thread variant (the CUDA default in the model; IBMVS_VEC_UPDATE=0 is off)
         cases += [("ext 4-px (H_next only)", ext_update(False, True), False),
                   ("ext 4-px (H_next + H_s)", ext_update(True, True), True)]
     if with_reference:

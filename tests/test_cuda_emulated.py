@@ -214,7 +214,7 @@ def test_emulation_rejects_faulty_kernels(selftest, fault, message):
 # ----------------------------------------------------------------------------------- the model on them
 def test_model_gpu_path_on_emulated_kernels_matches_torch(emu, monkeypatch):
     """The network as reconstruct runs it on a GPU (channels-last layers and features, one source per
-    chunk, the opt-in NHWC forward kernel and 4-pixel update) on the emulated CUDA kernels, against
+    chunk, the NHWC forward kernel and 4-pixel update, the CUDA defaults) on the emulated CUDA kernels, against
     the pure-PyTorch backend: the integration the GPU test ``test_model_backend_ext_matches_torch
     [cuda-True-True]`` checks on the device."""
     from tests.test_ops_ext import _compare_model_backends

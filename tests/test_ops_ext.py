@@ -161,6 +161,17 @@ def test_sampling_layout_is_what_each_backend_reads_without_a_copy(ext):
     assert ops.sampling_layout(odd, backend="ext").is_contiguous()
 
 
+@pytest.mark.parametrize("name,enabled", [("IBMVS_NHWC_KERNEL", _ext.nhwc_kernel_enabled),
+                                          ("IBMVS_VEC_UPDATE", _ext.vectorized_update_enabled)])
+def test_cuda_kernel_switches_are_on_unless_turned_off(name, enabled, monkeypatch):
+    monkeypatch.delenv(name, raising=False)
+    assert enabled()
+    for value, expected in [("", True), ("0", False), (" off ", False), ("False", False), ("no", False),
+                            ("1", True), ("YES", True), ("on", True)]:
+        monkeypatch.setenv(name, value)
+        assert enabled() is expected, (name, value)
+
+
 @pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-10), (torch.bfloat16, 3e-2)])
 def test_cpu_deform_conv_channels_last_in_and_out(ext, dtype, tol):
     # channels-last features give a channels-last output with the values of the NCHW path, and the
@@ -622,13 +633,13 @@ def _look_at(center, target):
     pytest.param("cuda", True, True, marks=[cuda, pytest.mark.gpu])])
 def test_model_backend_ext_matches_torch(ext, device, fast, nhwc, monkeypatch):
     """ext vs torch on a full forward pass; ``fast``: the ext run as reconstruct runs it on a GPU
-    (channels-last network and features, one source per batch); ``nhwc``: with the opt-in CUDA
-    kernels on (the NHWC deformable convolution and the 4-pixels-per-thread update)."""
+    (channels-last network and features, one source per batch); ``nhwc``: with the CUDA kernels
+    that are the default (the NHWC deformable convolution and the 4-pixels-per-thread update), else
+    with them switched off (the NCHW convolution and the one-pixel update)."""
     if device == "cuda" and not _cuda_ok():
         pytest.skip("the extension has no CUDA kernels")
-    if nhwc:
-        monkeypatch.setenv("IBMVS_NHWC_KERNEL", "1")
-        monkeypatch.setenv("IBMVS_VEC_UPDATE", "1")
+    monkeypatch.setenv("IBMVS_NHWC_KERNEL", "1" if nhwc else "0")
+    monkeypatch.setenv("IBMVS_VEC_UPDATE", "1" if nhwc else "0")
     tf32 = torch.backends.cudnn.allow_tf32
     torch.backends.cudnn.allow_tf32 = False  # the two runs' convolutions may use different algorithms
     try:

@@ -1,9 +1,10 @@
 """The compiled (C++/CUDA) twins of :mod:`ibmvs.ops._torch_impl`: checks and autograd.
 
 The compiled module is loaded (or built) on first use by :mod:`ibmvs.ops._loader`. Environment
-switches of the kernels: ``IBMVS_NHWC_KERNEL=1`` sends channels-last CUDA features to the NHWC
-forward kernel (see :func:`nhwc_kernel_enabled`); ``IBMVS_VEC_UPDATE=1`` runs the CUDA hypothesis
-update 4 pixels per thread (see :func:`vectorized_update_enabled`).
+switches of the kernels, both on by default: ``IBMVS_NHWC_KERNEL=0`` makes channels-last CUDA
+features contiguous for the NCHW forward kernel instead of the NHWC one (see
+:func:`nhwc_kernel_enabled`); ``IBMVS_VEC_UPDATE=0`` runs the CUDA hypothesis update one pixel per
+thread instead of four (see :func:`vectorized_update_enabled`).
 
 Every op checks shapes, dtypes and devices in Python first (``ValueError`` for shapes and
 devices, ``TypeError`` for dtypes, one line each) and then runs the kernels; the deformable
@@ -98,14 +99,14 @@ class _EpipolarDeformConv(torch.autograd.Function):
 
 
 def nhwc_kernel_enabled() -> bool:
-    """Whether channels-last CUDA features go to the NHWC forward kernel (``IBMVS_NHWC_KERNEL=1``).
+    """Whether channels-last CUDA features go to the NHWC forward kernel (on unless ``IBMVS_NHWC_KERNEL=0``).
 
-    Off by default: that kernel compiles (CI) and passes its tests when the CUDA sources run on
-    CPU threads (tests/test_cuda_emulated.py), but its GPU tests have not yet run on a GPU and it
-    has not been timed there; until then channels-last features are made contiguous and take the
-    NCHW kernel that has been verified and timed on a GPU.
+    On since its GPU tests passed on an H100 (2026-12-21, 44 of 44 ``-m gpu`` tests,
+    benchmarks/results/gpu_tests_nvidia_h100_2026-12-21.log), where it ran the forward at
+    1984x1312 in 4.0 ms against the NCHW kernel's 21.1 (bfloat16; benchmarks/OPS.md). Off, the
+    channels-last features are made contiguous and take the NCHW kernel.
     """
-    return env_flag("IBMVS_NHWC_KERNEL")
+    return env_flag("IBMVS_NHWC_KERNEL", default=True)
 
 
 def sampling_layout(src_feat: torch.Tensor) -> torch.Tensor:
@@ -180,16 +181,14 @@ def _check_update(inv_depth, masks, weights_logit, step, fusion) -> None:
 
 
 def vectorized_update_enabled() -> bool:
-    """Whether the CUDA update runs 4 pixels per thread with wide loads (``IBMVS_VEC_UPDATE=1``).
+    """Whether the CUDA update runs 4 pixels per thread with wide loads (on unless ``IBMVS_VEC_UPDATE=0``).
 
-    Off by default: the variant compiles (CI) and passes its tests when the CUDA sources run on
-    CPU threads (tests/test_cuda_emulated.py), but its GPU tests have not yet run on a GPU and
-    it has not been timed there. The default one pixel per thread is the same kernel template
-    with a width of 1: per pixel the arithmetic of the kernel that passed the GPU tests on the
-    H200 (benchmarks/results/gpu_tests_nvidia_h200_2026-12-17.log), rewritten since, emulated
-    but not yet run on a GPU either; the 4-pixel width adds the packing and the alignment checks.
+    On since its GPU tests passed on an H100 (2026-12-21, with the one-pixel width, the same
+    kernel template); there it moved 1752-1889 GB/s in float32 against 1743-1779 for one pixel per
+    thread, and 1448-1818 against 1223-1682 in float16 (benchmarks/OPS.md). Tensors whose pixel
+    count is not a multiple of 4 or that are not aligned take the one-pixel width anyway.
     """
-    return env_flag("IBMVS_VEC_UPDATE")
+    return env_flag("IBMVS_VEC_UPDATE", default=True)
 
 
 def hypothesis_update_fused(

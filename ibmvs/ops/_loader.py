@@ -41,9 +41,11 @@ _notified = False
 _cuda_error: str | None = None
 
 
-def env_flag(name: str) -> bool:
-    """Whether the environment variable ``name`` is set to 1 / true / yes / on."""
-    return os.environ.get(name, "").strip().lower() in ("1", "true", "yes", "on")
+def env_flag(name: str, default: bool = False) -> bool:
+    """Whether the environment variable ``name`` is set to 1 / true / yes / on; ``default`` when it
+    is unset or empty (so a switch that is on by default is turned off by 0 / false / no / off)."""
+    value = os.environ.get(name, "").strip().lower()
+    return default if not value else value in ("1", "true", "yes", "on")
 
 
 def _torch_major_minor() -> str:

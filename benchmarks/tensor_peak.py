@@ -8,7 +8,7 @@ peak of one iteration is the peak of all: nothing but ``H`` and the confidence m
 iteration), for each configuration of :attr:`IBMVS.source_chunk` / :attr:`IBMVS.image_chunk`:
 
     python benchmarks/tensor_peak.py --resolution 1984x1312 --json benchmarks/results/tensor_peak_cpu.json
-    python benchmarks/tensor_peak.py --device cuda --dtype bfloat16 --iters 9   (not yet run on a GPU)
+    python benchmarks/tensor_peak.py --device cuda --dtype bfloat16   (an H100: benchmarks/README.md)
 
 Counted: tensors allocated during the view, above what was allocated before it (the inputs and
 the weights; their sizes are reported beside). CPU numbers are oneDNN's, not cuDNN's (different

@@ -139,7 +139,7 @@ def bench_conv(rows, device, dtype, N, C, Cout, H, W, reps, warmup, with_referen
     flops_f, bytes_f, flops_b, bytes_b = conv_counts(N, C, Cout, H, W, H, W, elt)
     impls = [("ext", _ext.epipolar_deform_conv)] + ([("torch", ref.epipolar_deform_conv)] if with_reference else [])
     results = {}
-    if device.type == "cuda":  # the channels-last (NHWC) kernel, forward only (the CUDA default; IBMVS_NHWC_KERNEL=0 is off)
+    if device.type == "cuda":  # the channels-last (NHWC) kernel, forward only (the CUDA default; forced on for this row)
         os.environ["IBMVS_NHWC_KERNEL"] = "1"
         nhwc = dict(inp, src_feat=inp["src_feat"].contiguous(memory_format=torch.channels_last))
         with torch.no_grad():

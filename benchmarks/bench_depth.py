@@ -195,9 +195,11 @@ def _run_one(cfg: BenchConfig, scene, model, floor_fn) -> dict:
 @click.option("--iters", type=int, default=9, show_default=True)
 @click.option("--weights", default=None, help="Checkpoint (default: the shipped weights, random init if absent).")
 @click.option("--levers/--no-levers", default=True, show_default=True, help="Measure cudnn.benchmark x channels_last.")
+@click.option("--compile/--no-compile", "compile_nets", default=False, show_default=True,
+              help="torch.compile the networks for every row (compilation stays for the process, so all or none).")
 @click.option("--out", "out_dir", default=str(Path(__file__).resolve().parent / "results"), show_default=True,
               help="Folder of the JSON results.")
-def main(device, quick, resolutions, max_minutes, repeats, warmup, sources, iters, weights, levers, out_dir):
+def main(device, quick, resolutions, max_minutes, repeats, warmup, sources, iters, weights, levers, compile_nets, out_dir):
     """Sweep ops x dtype x resolution for the depth estimation and compare with the card's floor."""
     t_start = time.perf_counter()
     budget = max_minutes * 60.0
@@ -252,7 +254,7 @@ def main(device, quick, resolutions, max_minutes, repeats, warmup, sources, iter
     for res in res_list:
         W, H = res
         base = BenchConfig(resolution=res, sources=sources, iters=iters, device=str(dev), warmup=warmup,
-                           repeats=repeats, views=views, weights=weights)
+                           repeats=repeats, views=views, weights=weights, compile=compile_nets)
         elapsed = time.perf_counter() - t_start
         if elapsed > budget:
             for backend, dtype in PATHS:
@@ -305,7 +307,7 @@ def main(device, quick, resolutions, max_minutes, repeats, warmup, sources, iter
                 log(f"[{elapsed / 60:.1f} min] lever {lever}")
                 cfg = BenchConfig(resolution=res, sources=sources, iters=iters, device=str(dev), warmup=warmup,
                                   repeats=repeats, views=views, weights=weights, backend="auto", dtype="bfloat16",
-                                  fusion=False, profile=False, **lever)
+                                  fusion=False, profile=False, compile=compile_nets, **lever)
                 row.update(_run_one(cfg, scene, model, floor_fn))
                 release_memory(dev)
             row.pop("report", None)

@@ -16,6 +16,8 @@
 #   bench     benchmarks/bench_depth.py (quiet GPU; BENCH_MIN minutes)
 #   scaling   benchmarks/multi_gpu_scaling.py over 1,2,4,8 GPUs (those present), 48 views at 1984x1312
 #             (SCALE_ARGS: more options; a multi-GPU kind only)
+#   levers    `ibmvs bench` at 1984x1312 bf16 (warm-up 2, 3 timed views) with the opt-in levers:
+#             LEVER_RUNS="tag:flags,..." (default: none, --cuda-graphs, --compile, --compile --cuda-graphs)
 #   quick     `ibmvs bench` at 1984x1312 bf16: source chunk by size / all sources x NHWC kernel off / on,
 #             then one profiled view with the 25 costliest kernels (QUICK_PROFILE_ENV: its settings;
 #             QUICK_PROFILE=0 skips it; QUICK_RUNS="auto 1,0 0" picks the runs "CHUNK NHWC [VEC]";
@@ -123,6 +125,20 @@ if has scaling; then
       --num-src 4 --dtype bfloat16 --out-dir /tmp/scaling ${SCALE_ARGS:-} > "$LOG/scaling.log" 2>&1
   cp /tmp/scaling/scaling.json /tmp/scaling/scaling.md "$LOG/" 2>/dev/null
   stamp "scaling: done"; pack
+fi
+if has levers; then
+  stamp "levers"
+  IFS=, read -ra RUNS <<< "${LEVER_RUNS:-eager:,graphs:--cuda-graphs,compile:--compile,compile_graphs:--compile --cuda-graphs}"
+  for run in "${RUNS[@]}"; do
+    tag=${run%%:*}; flags=${run#*:}
+    timeout ${LEVER_TIMEOUT:-240} python3 -m ibmvs_cli bench --resolution ${LEVER_RES:-1984x1312} --dtype bfloat16 --warmup 2 \
+        --repeats 3 --no-profile $flags --json > "$LOG/levers_$tag.json" 2> "$LOG/levers_$tag.log"
+    stamp "levers: $tag rc $?"
+    python3 -c "import json,sys; r=json.load(open(sys.argv[1])); m=r['memory']; print(sys.argv[2], 'ms', [round(x,1) for x in r['time']['view_ms_all']], 'median', round(r['time']['view_ms'],1), 'peak alloc GB', round(m['peak_allocated_bytes']/1e9,3), 'reserved GB', round(m['peak_reserved_bytes']/1e9,3), '<1%', r['accuracy']['under']['1%'], 'graphs', r.get('cuda_graphs'), r['warnings'])" \
+        "$LOG/levers_$tag.json" $tag 2>&1 | tee -a "$LOG/levers.txt"
+    pack
+  done
+  stamp "levers: done"
 fi
 if has quick; then
   stamp "quick"

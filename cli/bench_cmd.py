@@ -16,8 +16,8 @@ from ibmvs.io import strict_json
 @click.option("--resolution", default="1984x1312", show_default=True, help="WIDTHxHEIGHT of the synthetic images.")
 @click.option("--sources", type=int, default=4, show_default=True, help="Source views S per reference view.")
 @click.option("--iters", type=int, default=9, show_default=True, help="Iterations T of the depth inference.")
-@click.option("--dtype", type=click.Choice(["float32", "bfloat16"]), default="float32", show_default=True,
-              help="Compute precision (bfloat16 = autocast).")
+@click.option("--dtype", type=click.Choice(["auto", "float32", "bfloat16"]), default="auto", show_default=True,
+              help="Compute precision (bfloat16 = autocast; auto = bfloat16 on CUDA, float32 on the CPU).")
 @click.option("--backend", type=click.Choice(["auto", "torch", "ext"]), default="auto", show_default=True,
               help="Op backend; the one that really ran is reported.")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda or cuda:N.")
@@ -34,18 +34,22 @@ from ibmvs.io import strict_json
               help="Channels-last (NHWC) weights and inputs [default: on, as reconstruct].")
 @click.option("--source-chunk", type=click.IntRange(min=0), default=None,
               help="Sources per D-Net/W-Net batch, 0 = all [default: by image size, as reconstruct].")
+@click.option("--cuda-graphs/--no-cuda-graphs", default=False, show_default=True,
+              help="Replay each view from a CUDA graph (captured at the 2nd view; CUDA only).")
+@click.option("--compile/--no-compile", "compile_nets", default=None,
+              help="torch.compile the networks, compiled during the warm-up views [default: on CUDA].")
 @click.option("--profile/--no-profile", default=True, show_default=True, help="Per-stage breakdown (one extra view).")
 @click.option("--kernels", "top_kernels", type=click.IntRange(min=0), default=0, show_default=True,
               help="With --profile: list this many kernels with the most device time (CPU: operators by CPU time).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of the table.")
 def command(resolution, sources, iters, dtype, backend, device, warmup, repeats, views, scene_kind, seed, weights,
-            cudnn_benchmark, channels_last, source_chunk, profile, top_kernels, as_json):
+            cudnn_benchmark, channels_last, source_chunk, cuda_graphs, compile_nets, profile, top_kernels, as_json):
     """Benchmark the depth estimation on a synthetic scene."""
     cfg = BenchConfig(
         resolution=parse_resolution(resolution), sources=sources, iters=iters, dtype=dtype, backend=backend,
         device=device, warmup=warmup, repeats=repeats, views=views, seed=seed, weights=weights,
         scene_kind=scene_kind, cudnn_benchmark=cudnn_benchmark, channels_last=channels_last, source_chunk=source_chunk,
-        profile=profile, top_kernels=top_kernels,
+        cuda_graphs=cuda_graphs, compile=compile_nets, profile=profile, top_kernels=top_kernels,
     ).validate()
     report = run_bench(cfg, log=lambda msg: click.echo(msg, err=True))
     if as_json:

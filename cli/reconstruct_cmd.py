@@ -23,7 +23,10 @@ from ibmvs.view_selection import parse_depth_range
 @click.option("--iters", type=int, default=9, show_default=True, help="IB-MVS iterations T.")
 @click.option("--depth-range", type=str, default=None, help="MIN,MAX depth for every view (default: from the sparse points).")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda or cuda:N.")
-@click.option("--dtype", type=click.Choice(["float32", "bfloat16"]), default="float32", show_default=True)
+@click.option("--dtype", type=click.Choice(["auto", "float32", "bfloat16"]), default="auto", show_default=True,
+              help="Network precision (bfloat16 = autocast; auto = bfloat16 on CUDA, float32 on the CPU).")
+@click.option("--compile/--no-compile", "compile_nets", default=None,
+              help="torch.compile the networks (about a minute at the first view) [default: on CUDA].")
 @click.option("--weights", type=click.Path(path_type=Path), default=None, help="Checkpoint (default: shipped weights).")
 @click.option("--backend", type=click.Choice(["auto", "torch", "ext"]), default="auto", show_default=True,
               help="Compiled ops (ext) or the pure-PyTorch path.")
@@ -36,13 +39,13 @@ from ibmvs.view_selection import parse_depth_range
 @click.option("--resume", is_flag=True, help="Reuse finished per-view results from the workspace.")
 @click.option("--no-previews", is_flag=True, help="Skip the PNG previews.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
-def command(images, sparse, out, workspace, max_size, num_src, iters, depth_range, device, dtype, weights, backend,
-            preset, min_views, reproj_error, depth_error, min_confidence, resume, no_previews, as_json):
+def command(images, sparse, out, workspace, max_size, num_src, iters, depth_range, device, dtype, compile_nets, weights,
+            backend, preset, min_views, reproj_error, depth_error, min_confidence, resume, no_previews, as_json):
     """Estimate a depth map per view with IB-MVS and fuse them into a point cloud."""
     cfg = ReconstructConfig(
         images=images, sparse=sparse, out=out, workspace=workspace, max_size=max_size, num_src=num_src, iters=iters,
         depth_range=parse_depth_range(depth_range) if depth_range else None, device=device, dtype=dtype,
-        weights=weights, backend=backend, preset=preset, min_consistent_views=min_views, reproj_error=reproj_error,
+        compile=compile_nets, weights=weights, backend=backend, preset=preset, min_consistent_views=min_views, reproj_error=reproj_error,
         rel_depth_error=depth_error, min_confidence=min_confidence, resume=resume, previews=not no_previews,
     )
     summary = reconstruct(cfg)

@@ -98,8 +98,29 @@ def scale_intrinsics(K: torch.Tensor, sx: float, sy: float | None = None) -> tor
     ``K [..., 3, 3]``.
     """
     sy = sx if sy is None else sy
-    S = torch.tensor([[sx, 0.0, 0.0], [0.0, sy, 0.0], [0.0, 0.0, 1.0]], dtype=K.dtype, device=K.device)
-    return S @ K
+    # diag(sx, sy, 1) @ K, as row scalings: the same numbers, and no host-to-device copy (so it can
+    # run inside a CUDA graph capture)
+    return torch.stack([K[..., 0, :] * sx, K[..., 1, :] * sy, K[..., 2, :]], -2)
+
+
+def inverse_3x3(M: torch.Tensor) -> torch.Tensor:
+    """Inverse of ``M [..., 3, 3]`` by cofactors (adjugate / determinant).
+
+    Unlike ``torch.linalg.inv`` it makes no error check, so it never waits for the device (and can be
+    captured in a CUDA graph); a singular ``M`` gives inf / nan. Meant for well-conditioned matrices
+    such as camera intrinsics.
+    """
+    a, b, c = M[..., 0, 0], M[..., 0, 1], M[..., 0, 2]
+    d, e, f = M[..., 1, 0], M[..., 1, 1], M[..., 1, 2]
+    g, h, i = M[..., 2, 0], M[..., 2, 1], M[..., 2, 2]
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g  # cofactors of the first row
+    adj = torch.stack([
+        torch.stack([A, c * h - b * i, b * f - c * e], -1),
+        torch.stack([B, a * i - c * g, c * d - a * f], -1),
+        torch.stack([C, b * g - a * h, a * e - b * d], -1),
+    ], -2)
+    det = a * A + b * B + c * C
+    return adj / det[..., None, None]
 
 
 def crop_intrinsics(K: torch.Tensor, x0: float, y0: float) -> torch.Tensor:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from ibmvs import ops
 from ibmvs.errors import InputError
 
-DTYPES = ("float32", "bfloat16")
+DTYPES = ("auto", "float32", "bfloat16")
 SCENE_KINDS = ("room", "object")
 
 
@@ -24,8 +24,9 @@ class BenchConfig:
     iters: int = 9
     """Iterations ``T`` of the depth inference."""
 
-    dtype: str = "float32"
-    """``float32`` or ``bfloat16`` (autocast), as ``ibmvs reconstruct --dtype`` (same default)."""
+    dtype: str = "auto"
+    """``float32``, ``bfloat16`` (autocast) or ``auto`` (:func:`ibmvs.model.default_dtype`: bfloat16 on
+    CUDA), as ``ibmvs reconstruct --dtype`` (same default)."""
 
     backend: str = "auto"
     """Op backend: ``auto``, ``torch`` or ``ext`` (the one that really ran is reported)."""
@@ -62,6 +63,15 @@ class BenchConfig:
     """Sources per D-Net/W-Net batch (:attr:`IBMVS.source_chunk`, 0 = all); None = as
     ``reconstruct`` does (:func:`ibmvs.model.auto_source_chunk`)."""
 
+    cuda_graphs: bool = False
+    """Replay each view's inference from a CUDA graph (:attr:`IBMVS.cuda_graphs`; captured at the
+    second view of the size, so use ``warmup >= 2``). CUDA only; ignored elsewhere."""
+
+    compile: bool | None = None
+    """``torch.compile`` the FPN, D-Nets and W-Nets (:func:`ibmvs.model.compile.compile_networks`);
+    the compilation happens during the warm-up views. None = as ``reconstruct`` does
+    (:func:`ibmvs.model.use_compile`: on CUDA)."""
+
     profile: bool = True
     """Profile one extra view for the per-stage breakdown."""
 
@@ -82,7 +92,7 @@ class BenchConfig:
         if self.iters < 1:
             raise InputError(f"--iters must be >= 1, got {self.iters}")
         if self.dtype not in DTYPES:
-            raise InputError(f"--dtype must be float32 or bfloat16, got {self.dtype!r}")
+            raise InputError(f"--dtype must be auto, float32 or bfloat16, got {self.dtype!r}")
         if self.backend not in ops.BACKENDS:
             raise InputError(f"--backend must be auto, torch or ext, got {self.backend!r}")
         if self.warmup < 0:

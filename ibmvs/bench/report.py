@@ -25,6 +25,9 @@ def format_report(report: dict) -> str:
         f"backend={report['backend']}  device={d['device']} ({d.get('name', '')})",
         f"scene        {report['scene']['kind']}, {report['scene']['views']} views, seed {report['scene']['seed']}, "
         f"timed views {report['scene']['timed_views']}",
+        "levers       " + ", ".join(f"{k} {v}" for k, v in report.get("levers", {}).items())
+        + (f"; graphs captured {report['cuda_graphs']['captures']}, replayed {report['cuda_graphs']['replays']}"
+           if report.get("cuda_graphs") else ""),
         "",
         f"time / view  {_fmt(tm['view_ms'])} ms median ({tm['timer']}; all: "
         f"{', '.join(_fmt(x) for x in tm['view_ms_all'])})",

@@ -22,7 +22,16 @@ from ibmvs.errors import InputError
 from ibmvs.eval.depth import pooled_depth_metrics
 from ibmvs.fusion import FusionConfig, fuse_point_cloud
 from ibmvs.geometry import relative_pose
-from ibmvs.model import IBMVS, ViewCameras, auto_image_chunk, auto_source_chunk, estimate_depth, use_channels_last
+from ibmvs.model import (IBMVS, ViewCameras, auto_image_chunk, auto_source_chunk, default_dtype, estimate_depth,
+                         use_channels_last, use_compile)
+from ibmvs.model.compile import compile_networks, compile_unavailable_reason
+
+
+def resolve_defaults(cfg: BenchConfig, device: torch.device) -> BenchConfig:
+    """``cfg`` with ``dtype="auto"`` and ``compile=None`` resolved for ``device`` as ``reconstruct``
+    resolves them (:func:`ibmvs.model.default_dtype`, :func:`ibmvs.model.use_compile`)."""
+    return dataclasses.replace(cfg, dtype=default_dtype(device) if cfg.dtype == "auto" else cfg.dtype,
+                               compile=use_compile(device) if cfg.compile is None else cfg.compile)
 
 
 def resolve_levers(cfg: BenchConfig, device: torch.device) -> dict:
@@ -32,26 +41,38 @@ def resolve_levers(cfg: BenchConfig, device: torch.device) -> dict:
     channels_last = use_channels_last(device) if cfg.channels_last is None else cfg.channels_last
     chunk = auto_source_chunk(H, W, cfg.sources) if cfg.source_chunk is None else cfg.source_chunk
     return {"cudnn_benchmark": cfg.cudnn_benchmark, "channels_last": bool(channels_last), "source_chunk": int(chunk),
-            "image_chunk": auto_image_chunk(H, W, cfg.sources + 1)}
+            "image_chunk": auto_image_chunk(H, W, cfg.sources + 1),
+            "cuda_graphs": bool(cfg.cuda_graphs and device.type == "cuda"), "compile": bool(cfg.compile)}
 
 
 @contextlib.contextmanager
-def _settings(cfg: BenchConfig, model: IBMVS, device: torch.device):
-    """Backend, cudnn.benchmark, memory format and source/image chunks for the run; restored afterwards."""
+def _settings(cfg: BenchConfig, model: IBMVS, device: torch.device, warnings: list[str]):
+    """Backend, cudnn.benchmark, memory format, source/image chunks and CUDA graphs for the run;
+    restored afterwards. ``compile`` compiles ``model`` in place (not undone); a reason it cannot
+    goes to ``warnings``."""
     levers = resolve_levers(cfg, device)
     old_backend, old_bench = ops.get_backend(), torch.backends.cudnn.benchmark
-    old_chunks = model.source_chunk, model.image_chunk
+    old_chunks, old_graphs = (model.source_chunk, model.image_chunk), model.cuda_graphs
     ops.set_backend(cfg.backend)
     torch.backends.cudnn.benchmark = cfg.cudnn_benchmark
     model.source_chunk, model.image_chunk = levers["source_chunk"], levers["image_chunk"]
+    model.cuda_graphs = levers["cuda_graphs"]
     if levers["channels_last"]:
         model.to(memory_format=torch.channels_last)
+    if cfg.compile:
+        reason = compile_unavailable_reason(device)
+        if reason:
+            warnings.append(f"--compile ignored: {reason}")
+        else:
+            compile_networks(model)
     try:
         yield
     finally:
         ops.set_backend(old_backend)
         torch.backends.cudnn.benchmark = old_bench
         model.source_chunk, model.image_chunk = old_chunks
+        model.cuda_graphs = old_graphs
+        model._graphs.clear()
         if levers["channels_last"]:
             model.to(memory_format=torch.contiguous_format)
 
@@ -184,6 +205,7 @@ def run_bench_detailed(cfg: BenchConfig, scene: BenchScene | None = None, model:
     cfg.validate()
     log = log or (lambda msg: None)
     device = resolve_device(cfg.device)
+    cfg = resolve_defaults(cfg, device)
     warnings: list[str] = []
     if model is None:
         model, weights_info, warnings = load_bench_model(cfg.weights, device, cfg.seed)
@@ -201,7 +223,7 @@ def run_bench_detailed(cfg: BenchConfig, scene: BenchScene | None = None, model:
     warm, timed, prof_ref = _view_schedule(cfg)
     runner = _ViewRunner(cfg, scene, model, device)
     ctx = torch.cuda.device(device) if device.type == "cuda" else contextlib.nullcontext()
-    with ctx, _settings(cfg, model, device):
+    with ctx, _settings(cfg, model, device, warnings):
         backend = ops.resolved_backend(cfg.backend)
         log(f"bench: {cfg.resolution[0]}x{cfg.resolution[1]}, S={cfg.sources}, T={cfg.iters}, {cfg.dtype}, "
             f"backend {backend}, device {device}; {len(warm)} warm-up + {len(timed)} timed views")
@@ -220,12 +242,13 @@ def run_bench_detailed(cfg: BenchConfig, scene: BenchScene | None = None, model:
             warnings.append("fusion not timed: it needs at least 2 distinct timed views")
     gts = [scene.depths[r].numpy() for r in timed]
     report = _report(cfg, scene, device, backend, weights_info, warnings, (warm, timed, prof_ref), views, stages,
-                     top, fusion, depth_accuracy(depths, gts))
+                     top, fusion, depth_accuracy(depths, gts),
+                     model._graphs if resolve_levers(cfg, device)["cuda_graphs"] else None)
     return BenchRun(report, timed, depths, gts)
 
 
 def _report(cfg, scene, device, backend, weights_info, warnings, schedule, views, stages, top, fusion,
-            accuracy) -> dict:
+            accuracy, model_graphs=None) -> dict:
     """The JSON-ready report of :func:`run_bench_detailed`."""
     warm, timed, prof_ref = schedule
     cuda = device.type == "cuda"
@@ -258,9 +281,13 @@ def _report(cfg, scene, device, backend, weights_info, warnings, schedule, views
             "resident_bytes": max(v["resident"] for v in views) if cuda else None,
             "host_max_rss_bytes": int(rss),
             "measure": ("torch.cuda.max_memory_allocated per timed view (includes the resident weights and the "
-                        "view's input images), max over views" if cuda else
+                        "view's input images), max over views"
+                        + ("; with CUDA graphs a replay allocates nothing: the graph's memory pool is reserved, so "
+                           "peak_reserved_bytes is the figure to read" if model_graphs is not None else "") if cuda else
                         "no device memory on the CPU; host_max_rss_bytes is the process's peak RSS (whole lifetime)"),
         },
+        "cuda_graphs": ({"captures": model_graphs.captures, "replays": model_graphs.replays}
+                        if model_graphs is not None else None),
         "stages": stages,
         "stages_note": "dnet{l} includes sampling; device_ms sums the kernels launched inside the range",
         "top_kernels": top,

@@ -47,6 +47,22 @@ def use_channels_last(device: torch.device) -> bool:
     return torch.device(device).type in ("cuda", "cpu")
 
 
+def default_dtype(device: torch.device) -> str:
+    """The network dtype that ``--dtype auto`` means on ``device``: bfloat16 autocast on CUDA (on an
+    H100 at 1984x1312: 623 vs 849 ms per view eagerly, the share of pixels under 1 % error within 0.01
+    points of float32; benchmarks/README.md), float32 elsewhere (the CPU's bfloat16 is not faster)."""
+    return "bfloat16" if torch.device(device).type == "cuda" else "float32"
+
+
+def use_compile(device: torch.device) -> bool:
+    """Whether ``--compile auto`` compiles the networks (:mod:`ibmvs.model.compile`): on CUDA when
+    Triton is there (H100, 1984x1312, bfloat16: 415-446 vs 610-623 ms per view; benchmarks/README.md),
+    not on the CPU (minutes of compilation on a small machine for no measured gain)."""
+    from ibmvs.model.compile import compile_unavailable_reason
+
+    return torch.device(device).type == "cuda" and compile_unavailable_reason(device) is None
+
+
 @torch.inference_mode()
 def estimate_depth(model: IBMVS, ref_image: torch.Tensor, src_images: torch.Tensor, cams: ViewCameras,
                    depth_min: torch.Tensor, depth_max: torch.Tensor, iterations: int | None = None,
@@ -74,5 +90,6 @@ def estimate_depth(model: IBMVS, ref_image: torch.Tensor, src_images: torch.Tens
     return out
 
 
-__all__ = ["SOURCE_CHUNK_PIXELS", "auto_image_chunk", "auto_source_chunk", "estimate_depth", "pad_to_multiple", "use_channels_last",
+__all__ = ["SOURCE_CHUNK_PIXELS", "auto_image_chunk", "auto_source_chunk", "default_dtype", "estimate_depth",
+           "pad_to_multiple", "use_channels_last", "use_compile",
            "Features", "ViewCameras"]

@@ -10,7 +10,7 @@ import torch.nn as nn
 from torch.profiler import record_function
 
 from ibmvs import ops
-from ibmvs.geometry import scale_intrinsics
+from ibmvs.geometry import inverse_3x3, scale_intrinsics
 
 
 class ConvLReLU(nn.Sequential):
@@ -51,7 +51,7 @@ class EpipolarCameras:
     def at_scale(cls, K_ref, K_src, R, t, scale: float) -> "EpipolarCameras":
         """Cameras for both images resized by ``scale`` (exact under the corner convention)."""
         K_ref_s = scale_intrinsics(K_ref, scale)
-        return cls(torch.linalg.inv(K_ref_s), scale_intrinsics(K_src, scale), R, t)
+        return cls(inverse_3x3(K_ref_s), scale_intrinsics(K_src, scale), R, t)
 
     def select(self, B: int, S: int, s0: int, s1: int) -> "EpipolarCameras":
         """The pairs of sources ``s0 <= s < s1`` (``N = B S`` pairs, reference-major)."""
@@ -74,6 +74,7 @@ class EpipolarDeformConv(nn.Module):
         nn.init.kaiming_uniform_(self.weight.view(cout, cin * taps), a=math.sqrt(5))
         nn.init.uniform_(self.bias, -bound, bound)
 
+    @torch.compiler.disable  # an eager op inside compiled D-Nets (ibmvs.model.compile)
     def forward(self, src_feat: torch.Tensor, inv_depth: torch.Tensor, cams: EpipolarCameras) -> torch.Tensor:
         """``src_feat [N, C, Hs, Ws]``, ``inv_depth [N, 1, H, W]`` -> ``[N, Cout, H, W]``."""
         weight, bias = self.weight, self.bias

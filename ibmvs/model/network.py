@@ -10,6 +10,7 @@ from torch.profiler import record_function
 from ibmvs import ops
 from ibmvs.geometry import inverse_depth_range
 from ibmvs.model.config import ModelConfig
+from ibmvs.model.cuda_graph import InferGraphs, graphs_supported
 from ibmvs.model.dnet import DNet, downscale_pyramid
 from ibmvs.model.fpn import FeaturePyramid
 from ibmvs.model.layers import EpipolarCameras, select_sources
@@ -77,7 +78,10 @@ def _memory_format_of(x: torch.Tensor) -> torch.memory_format:
 
 def repeat_per_source(x: torch.Tensor, n: int) -> torch.Tensor:
     """``[B, ...] -> [B*n, ...]``, each reference repeated for its ``n`` sources."""
-    return x if n == 1 else x.repeat_interleave(n, 0)
+    if n == 1:
+        return x
+    # = x.repeat_interleave(n, 0) (a contiguous copy), by expand: no device-to-host size check (CUDA-graph safe)
+    return x.unsqueeze(1).expand(x.shape[0], n, *x.shape[1:]).flatten(0, 1).contiguous()
 
 
 @dataclass
@@ -127,12 +131,15 @@ class IBMVS(nn.Module):
     ``S``). The decisions are the same; fewer sources per batch lower a view's peak memory (the
     activations scale with it) at the cost of more, smaller kernel launches. See :func:`ibmvs.model.inference.auto_source_chunk`.
     ``image_chunk`` does the same for the FPN in :meth:`encode` (images per batch, 0 = all).
+    ``cuda_graphs``: replay :meth:`infer` from CUDA graphs (see there); off by default.
     """
 
     def __init__(self, cfg: ModelConfig | None = None):
         super().__init__()
         self.source_chunk = 0
         self.image_chunk = 0
+        self.cuda_graphs = False
+        self._graphs = InferGraphs()
         self.cfg = (cfg or ModelConfig()).validate()
         F = self.cfg.features
         slope = self.cfg.leaky_slope
@@ -178,7 +185,7 @@ class IBMVS(nn.Module):
             raise ValueError(f"src must hold B*S images (B={B}), got {src.levels[0].shape[0]}")
         cams.check(B, S)
         H, W = ref.levels[-1].shape[-2:]
-        K_ref = cams.K_ref.float().repeat_interleave(S, 0)
+        K_ref = repeat_per_source(cams.K_ref.float(), S)
         K_src, R, t = (x.float().flatten(0, 1) for x in (cams.K_src, cams.R, cams.t))
         with torch.autocast(K_ref.device.type, enabled=False):  # cameras stay float32 under autocast
             grid_cams = [EpipolarCameras.at_scale(K_ref, K_src, R, t, 0.5**e) for e in range(NUM_LEVELS + 2)]
@@ -227,8 +234,29 @@ class IBMVS(nn.Module):
     # ------------------------------------------------------------------ the algorithm
     def infer(self, ref: Features, src: Features, cams: ViewCameras, depth_min: torch.Tensor,
               depth_max: torch.Tensor, iterations: int | None = None, return_history: bool = False) -> DepthOutput:
-        """Iterative depth inference (Sec. 3.2). ``depth_min, depth_max``: ``[B]``."""
+        """Iterative depth inference (Sec. 3.2, :meth:`iterate`). ``depth_min, depth_max``: ``[B]``.
+
+        With :attr:`cuda_graphs` set, no gradient and no history asked, a CUDA view runs as a
+        replay of a captured graph from the second view of its size on (:mod:`ibmvs.model.cuda_graph`).
+        """
         T = iterations or self.cfg.iterations
+        if not (self.cuda_graphs and not return_history and not torch.is_grad_enabled()
+                and graphs_supported(depth_min)):
+            return self.iterate(ref, src, cams, depth_min, depth_max, T, return_history)
+        inputs = [*ref.levels, *src.levels, cams.K_ref, cams.K_src, cams.R, cams.t, depth_min, depth_max]
+
+        def run(*x):
+            n = NUM_LEVELS
+            out = self.iterate(Features(list(x[:n])), Features(list(x[n:2 * n])), ViewCameras(*x[2 * n:2 * n + 4]),
+                               x[-2], x[-1], T)
+            return out.depth, out.inv_depth, out.confidence
+
+        settings = (T, self.source_chunk, ops.resolved_backend(), ops.kernel_switches(), self.training)
+        return DepthOutput(*self._graphs.run(run, inputs, settings))
+
+    def iterate(self, ref: Features, src: Features, cams: ViewCameras, depth_min: torch.Tensor,
+                depth_max: torch.Tensor, T: int, return_history: bool = False) -> DepthOutput:
+        """The ``T`` iterations of Sec. 3.2, eagerly (see :meth:`infer`)."""
         ctx = self.prepare(ref, src, cams)
         D_min, D_max, R = inverse_depth_range(depth_min.float(), depth_max.float())  # R < 0
         H = ((D_max + D_min) / 2).view(-1, 1, 1, 1).expand(ctx.B, 1, *ctx.size).contiguous()  # H^0

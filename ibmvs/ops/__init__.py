@@ -48,6 +48,12 @@ def resolved_backend(backend: str | None = None) -> str:
     return "torch" if _impl(backend) is _torch_impl else "ext"
 
 
+def kernel_switches() -> tuple[str, str]:
+    """The environment switches the compiled kernels read per call (``IBMVS_NHWC_KERNEL``,
+    ``IBMVS_VEC_UPDATE``, see :mod:`ibmvs.ops._ext`): part of what a captured CUDA graph depends on."""
+    return tuple(os.environ.get(name, "") for name in ("IBMVS_NHWC_KERNEL", "IBMVS_VEC_UPDATE"))
+
+
 def epipolar_deform_conv(src_feat, inv_depth, K_ref_inv, K_src, R, t, weight, bias=None, backend=None):
     """See :func:`ibmvs.ops._torch_impl.epipolar_deform_conv`."""
     return _impl(backend).epipolar_deform_conv(src_feat, inv_depth, K_ref_inv, K_src, R, t, weight, bias)

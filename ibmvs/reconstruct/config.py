@@ -34,8 +34,11 @@ class ReconstructConfig:
     """Override of every view's depth range (MIN, MAX); default from the sparse points."""
     device: str = "auto"
     """``auto`` (CUDA when available), ``cpu``, ``cuda`` or ``cuda:N``."""
-    dtype: str = "float32"
-    """``float32`` or ``bfloat16`` (autocast of the network; the hypothesis stays float32)."""
+    dtype: str = "auto"
+    """``float32``, ``bfloat16`` (autocast of the network; the hypothesis stays float32) or ``auto``
+    (:func:`ibmvs.model.default_dtype`: bfloat16 on CUDA, float32 elsewhere)."""
+    compile: bool | None = None
+    """``torch.compile`` the networks (:mod:`ibmvs.model.compile`); None = :func:`ibmvs.model.use_compile` (on CUDA)."""
     weights: Path | None = None
     """Checkpoint to use; None = the shipped default weights."""
     backend: str = "auto"
@@ -69,8 +72,8 @@ class ReconstructConfig:
             raise InputError(f"--iters must be >= 1, got {self.iters}")
         if self.max_size is not None and self.max_size < 32:
             raise InputError(f"--max-size must be >= 32 pixels, got {self.max_size}")
-        if self.dtype not in ("float32", "bfloat16"):
-            raise InputError(f"--dtype must be float32 or bfloat16, got {self.dtype!r}")
+        if self.dtype not in ("auto", "float32", "bfloat16"):
+            raise InputError(f"--dtype must be auto, float32 or bfloat16, got {self.dtype!r}")
         if self.backend not in ("auto", "torch", "ext"):
             raise InputError(f"--backend must be auto, torch or ext, got {self.backend!r}")
         if self.depth_range is not None:

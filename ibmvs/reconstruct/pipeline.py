@@ -21,7 +21,8 @@ from ibmvs.fusion import FusedCloud, FusionConfig, fuse_point_cloud, normals_fro
 from ibmvs.io.atomic import atomic_write_text
 from ibmvs.io.dense import write_dense_map
 from ibmvs.io.ply import write_point_cloud, write_vis
-from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, load_model
+from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, default_dtype, load_model, use_compile
+from ibmvs.model.compile import compile_networks, compile_unavailable_reason
 from ibmvs.reconstruct.config import DEFAULT_MAX_SIZE, ReconstructConfig
 from ibmvs.reconstruct.depth_stage import DepthEstimator, available_bytes, estimate_view_bytes
 from ibmvs.reconstruct.previews import write_confidence_preview, write_depth_preview
@@ -134,7 +135,8 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
     times["prepare"] = time.perf_counter() - t0
     ranks = f", {dctx.world_size} ranks ({dctx.backend})" if dctx.distributed else ""
     log(f"ibmvs: {len(work.views)} views at up to {work.grid[0]}x{work.grid[1]}, S={cfg.num_src}, T={cfg.iters}, "
-        f"device {inp.device}{ranks}, {cfg.dtype}, ops backend {ops.resolved_backend(cfg.backend)}")
+        f"device {inp.device}{ranks}, {cfg.dtype}, ops backend {ops.resolved_backend(cfg.backend)}"
+        + ("; networks compiled at the first view (about a minute; --no-compile skips it)" if cfg.compile else ""))
 
     t0 = time.perf_counter()
     per_view_seconds, skipped = _estimate_depths(cfg, dctx, inp, work, progress)  # 3. this rank's views
@@ -155,7 +157,7 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
         "views": len(work.views), "views_computed": len(per_view_seconds), "views_resumed": skipped,
         "points": len(cloud), "cloud": str(cfg.out), "workspace": str(work.ws.root),
         "size": list(work.grid), "device": str(inp.device), "dtype": cfg.dtype,
-        "backend": ops.resolved_backend(cfg.backend), "times_s": times, "per_view_s": per_view_seconds,
+        "compiled": bool(cfg.compile), "backend": ops.resolved_backend(cfg.backend), "times_s": times, "per_view_s": per_view_seconds,
         "ranks": {"world_size": dctx.world_size, "backend": dctx.backend,
                   "views_per_rank": [len(d) for d in per_rank]},
         "fusion": {"config": inp.fusion.__dict__, "diagnostics": diag.to_dict(), "explanation": diag.explain(inp.fusion)},
@@ -197,6 +199,17 @@ def _check_input(cfg: ReconstructConfig, dctx: distributed.DistContext, log) -> 
     weights = Path(cfg.weights or DEFAULT_WEIGHTS)
     model = load_model(weights, device)
     ops.set_backend(cfg.backend)
+    if cfg.dtype == "auto":  # resolved once the device is known; the workspace records the resolved value
+        cfg.dtype = default_dtype(device)
+    if cfg.compile is None:
+        cfg.compile = use_compile(device)
+    if cfg.compile:
+        reason = compile_unavailable_reason(device)
+        if reason:
+            log(f"warning: --compile ignored: {reason}")
+            cfg.compile = False
+        else:
+            compile_networks(model)
     fusion = FusionConfig.preset(cfg.preset, min_consistent_views=cfg.min_consistent_views,
                                  reproj_error=cfg.reproj_error, rel_depth_error=cfg.rel_depth_error,
                                  confidence_threshold=cfg.min_confidence)

@@ -92,6 +92,10 @@ def test_graphs_capture_at_second_sight_and_keep_only_the_latest():
     # a different `extra` setting is a different signature
     g.run(fn, [x, y], extra=("other",))
     assert g.captures == 3
+    g.clear()
+    assert g.current is None and not g.seen and g.captures == 3
+    g.clear(counts=True)
+    assert (g.captures, g.replays) == (0, 0)
 
 
 def test_graph_capture_failure_falls_back_to_eager_with_one_warning():

@@ -57,6 +57,7 @@ def _settings(cfg: BenchConfig, model: IBMVS, device: torch.device, warnings: li
     torch.backends.cudnn.benchmark = cfg.cudnn_benchmark
     model.source_chunk, model.image_chunk = levers["source_chunk"], levers["image_chunk"]
     model.cuda_graphs = levers["cuda_graphs"]
+    model._graphs.clear(counts=True)  # the report counts this run's captures and replays
     if levers["channels_last"]:
         model.to(memory_format=torch.channels_last)
     if cfg.compile:

@@ -55,11 +55,14 @@ class InferGraphs:
         self.captures = 0  # graphs captured so far (for tests and reports)
         self.replays = 0
 
-    def clear(self) -> None:
-        """Drop the captured graph (and its memory pool) and forget the signatures seen."""
+    def clear(self, counts: bool = False) -> None:
+        """Drop the captured graph (and its memory pool) and forget the signatures seen; ``counts``:
+        also zero :attr:`captures` and :attr:`replays`."""
         self.current = None
         self.seen.clear()
         self.failed.clear()
+        if counts:
+            self.captures = self.replays = 0
 
     def run(self, fn: Callable[..., tuple], inputs: Sequence[torch.Tensor], extra: tuple = ()) -> tuple:
         key = signature(inputs, extra)

@@ -3,7 +3,7 @@
 #   bash benchmarks/gpu_session.sh TRAIN_MINUTES [JOBS...]
 # JOBS (run in this order):
 #   train     three training stages in the foreground (S1_MIN/S2_MIN/S3_MIN minutes each; S1_MIN=0
-#             skips stage 1; carry/init.pt, if present, initialises the first stage run;
+#             skips stage 1, S3_MIN=0 stage 3 (stage 2's checkpoint is exported as weights_s2_fp16.pt); carry/init.pt, if present, initialises the first stage run;
 #             carry/resume_s3.pt resumes stage 3 only; S{1,2,3}_BATCH batch sizes (4, 4, 2);
 #             S{1,2,3}_REUSE samples per rendered scene (default REUSE, default 1); S1_HYP the stage-1
 #             hypotheses (constant, the paper's, by default; near_gt or mixed: see TrainConfig), S1_LR its lr;
@@ -75,8 +75,10 @@ if has train; then
       fi
       stamp "train: stage 2"
       python3 -m ibmvs_cli train --stage 2 --out $RUN/s2 $INIT2 --max-minutes $S2 $B2 $R2 --lr 1e-4 $COMMON
-      stamp "train: stage 3"
-      python3 -m ibmvs_cli train --stage 3 --out $RUN/s3 --init $RUN/s2/last.pt --max-minutes $S3 $B3 $R3 --lr 2e-5 $COMMON
+      if [ "$S3" != 0 ]; then
+        stamp "train: stage 3"
+        python3 -m ibmvs_cli train --stage 3 --out $RUN/s3 --init $RUN/s2/last.pt --max-minutes $S3 $B3 $R3 --lr 2e-5 $COMMON
+      fi
     fi; } > "$LOG/train.log" 2>&1
   stamp "train: done"
   for s in s1 s2 s3; do

@@ -16,9 +16,11 @@
 #   bench     benchmarks/bench_depth.py (quiet GPU; BENCH_MIN minutes)
 #   scaling   benchmarks/multi_gpu_scaling.py over 1,2,4,8 GPUs (those present), 48 views at 1984x1312
 #             (SCALE_ARGS: more options; a multi-GPU kind only)
-#   levers    `ibmvs bench` at 1984x1312 bf16 (warm-up 2, 3 timed views) with the opt-in levers:
-#             LEVER_RUNS="tag:flags,..." (default: none, --cuda-graphs, --compile, --compile --cuda-graphs)
-#   quick     `ibmvs bench` at 1984x1312 bf16: source chunk by size / all sources x NHWC kernel off / on,
+#   levers    `ibmvs bench` at 1984x1312 bf16 (warm-up 2, 3 timed views) with and without the levers:
+#             LEVER_RUNS="tag:flags,..." (default: eager, CUDA graphs, compiled, compiled + graphs; --compile
+#             is the CUDA default, so the eager runs pass --no-compile)
+#   quick     `ibmvs bench` at 1984x1312 bf16, eager (--no-compile, as before compile became the CUDA
+#             default, so the rows compare with earlier leases): source chunk by size / all sources x NHWC kernel off / on,
 #             then one profiled view with the 25 costliest kernels (QUICK_PROFILE_ENV: its settings;
 #             QUICK_PROFILE=0 skips it; QUICK_RUNS="auto 1,0 0" picks the runs "CHUNK NHWC [VEC]";
 #             VEC, the 4-pixels-per-thread update kernel, defaults to NHWC's value; then
@@ -130,7 +132,7 @@ if has scaling; then
 fi
 if has levers; then
   stamp "levers"
-  IFS=, read -ra RUNS <<< "${LEVER_RUNS:-eager:,graphs:--cuda-graphs,compile:--compile,compile_graphs:--compile --cuda-graphs}"
+  IFS=, read -ra RUNS <<< "${LEVER_RUNS:-eager:--no-compile,graphs:--no-compile --cuda-graphs,compile:--compile,compile_graphs:--compile --cuda-graphs}"
   for run in "${RUNS[@]}"; do
     tag=${run%%:*}; flags=${run#*:}
     timeout ${LEVER_TIMEOUT:-240} python3 -m ibmvs_cli bench --resolution ${LEVER_RES:-1984x1312} --dtype bfloat16 --warmup 2 \
@@ -147,7 +149,7 @@ if has quick; then
   IFS=, read -ra RUNS <<< "${QUICK_RUNS:-auto 0,auto 1,0 0,0 1}"
   for run in "${RUNS[@]}"; do  # source chunk (auto = by image size), NHWC kernel off/on, 4-pixel update (default: as NHWC)
     set -- $run; A=""; [ "$1" != auto ] && A="--source-chunk $1"; V=${3:-$2}; tag="chunk_$1_nhwc_$2_vec_$V"
-    IBMVS_NHWC_KERNEL=$2 IBMVS_VEC_UPDATE=$V timeout 60 python3 -m ibmvs_cli bench --resolution 1984x1312 --dtype bfloat16 --warmup 1 \
+    IBMVS_NHWC_KERNEL=$2 IBMVS_VEC_UPDATE=$V timeout 60 python3 -m ibmvs_cli bench --resolution 1984x1312 --dtype bfloat16 --no-compile --warmup 1 \
         --repeats 2 --no-profile $A --json > "$LOG/bench_$tag.json" 2> "$LOG/bench_$tag.log"
     python3 -c "import json,sys; r=json.load(open(sys.argv[1])); print(sys.argv[2], r['levers'], 'ms', round(r['time']['view_ms'],1), 'peak GB', round(r['memory']['peak_allocated_bytes']/1e9,2), '<1%', r['accuracy']['under']['1%'])" \
         "$LOG/bench_$tag.json" $tag 2>&1 | tee -a "$LOG/quick.txt"
@@ -157,7 +159,7 @@ if has quick; then
     timeout 60 python3 benchmarks/tensor_peak.py --device cuda --dtype $dt --resolution 1984x1312 \
         --json "$LOG/tensor_peak_${CARD}_$dt.json" 2>&1 | tee -a "$LOG/quick.txt"
   done; pack
-  [ "${QUICK_PROFILE:-1}" = 1 ] && env ${QUICK_PROFILE_ENV:-IBMVS_NHWC_KERNEL=1 IBMVS_VEC_UPDATE=1} timeout 90 python3 -m ibmvs_cli bench --resolution 1984x1312 --dtype bfloat16 \
+  [ "${QUICK_PROFILE:-1}" = 1 ] && env ${QUICK_PROFILE_ENV:-IBMVS_NHWC_KERNEL=1 IBMVS_VEC_UPDATE=1} timeout 90 python3 -m ibmvs_cli bench --resolution 1984x1312 --dtype bfloat16 --no-compile \
       --warmup 1 --repeats 1 --kernels 25 > "$LOG/bench_profile.txt" 2>&1
   stamp "quick: done"; pack
 fi

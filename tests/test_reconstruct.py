@@ -316,20 +316,30 @@ def test_demo_runs_end_to_end_and_reports_scores(random_weights, tmp_path):
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_cuda_reconstruct_matches_cpu(tiny_scene, random_weights, tmp_path):
-    """On a GPU (channels-last network, compiled or pure-PyTorch ops, TF32 convolutions) the depth
-    maps agree with the CPU run up to float rounding."""
-    maps = {}
-    for dev in ("cpu", "cuda"):
-        out = tmp_path / dev / "cloud.ply"
-        args = reconstruct_args(tiny_scene, out, random_weights)
+    """On a GPU (channels-last network, compiled or pure-PyTorch ops, TF32 convolutions, the
+    networks compiled when Triton is there) the float32 depth maps agree with the CPU run up to
+    float rounding; the default GPU mode (bfloat16, compiled) runs and says so in its summary."""
+    from ibmvs.model import use_compile
+
+    maps, summaries = {}, {}
+    for run, dev, extra in (("cpu", "cpu", ["--dtype", "float32"]), ("cuda", "cuda", ["--dtype", "float32"]),
+                            ("cuda_default", "cuda", [])):
+        out = tmp_path / run / "cloud.ply"
+        args = reconstruct_args(tiny_scene, out, random_weights, *extra)
         args[args.index("--device") + 1] = dev
         code, log = run_cli(args)
         assert code == 0, log
-        ws = out.parent / "cloud_workspace" / "stereo" / "depth_maps"
-        maps[dev] = {p.name: read_dense_map(p) for p in ws.glob("*.photometric.bin")}
-    assert maps["cpu"].keys() == maps["cuda"].keys() and maps["cpu"]
+        ws = out.parent / "cloud_workspace"
+        maps[run] = {p.name: read_dense_map(p) for p in (ws / "stereo" / "depth_maps").glob("*.photometric.bin")}
+        summaries[run] = json.loads((ws / "ibmvs_summary.json").read_text())
+    assert maps["cpu"].keys() == maps["cuda"].keys() == maps["cuda_default"].keys() and maps["cpu"]
     rel = np.concatenate([np.abs(maps["cuda"][k] / maps["cpu"][k] - 1).ravel() for k in maps["cpu"]])
     assert np.median(rel) < 1e-3 and np.quantile(rel, 0.99) < 0.02, (np.median(rel), np.quantile(rel, 0.99))
+    compiled = use_compile(torch.device("cuda"))
+    assert (summaries["cuda_default"]["dtype"], summaries["cuda_default"]["compiled"]) == ("bfloat16", compiled)
+    assert summaries["cuda"]["compiled"] == compiled
+    for d in maps["cuda_default"].values():
+        assert np.isfinite(d).all() and (d > 0).mean() > 0.5
 
 
 @pytest.mark.parametrize("chunk_pixels", [None, 160 * 128], ids=["all_sources", "one_source_per_batch"])

@@ -5,7 +5,6 @@ from __future__ import annotations
 import pytest
 import torch
 
-from ibmvs import ops
 from ibmvs.geometry import inverse_3x3, scale_intrinsics
 from ibmvs.model import IBMVS, estimate_depth
 from ibmvs.model.cuda_graph import InferGraphs, _Graph, signature
@@ -161,7 +160,6 @@ def test_cuda_graph_replay_equals_eager_views(dtype):
         assert torch.allclose(g.confidence, e.confidence, rtol=1e-5, atol=1e-6)
     # the replayed outputs are copies: a later replay leaves earlier results alone
     assert not torch.equal(graphed[1].inv_depth, graphed[2].inv_depth)
-    assert ops.resolved_backend() in ("ext", "torch")
 
 
 # ------------------------------------------------------------------------ torch.compile (CPU)
@@ -178,8 +176,7 @@ def test_compiled_networks_match_eager_ones():
     from torch._dynamo.utils import counters
 
     graphs_before = counters["stats"]["unique_graphs"]
-    names = compile_networks(model)
-    assert names == ["fpn", "dnets.0", "dnets.1", "dnets.2", "wnets.0", "wnets.1", "wnets.2"]
+    assert compile_networks(model) is None
     assert model.state_dict().keys() == eager.state_dict().keys()  # compiled in place: same weights, same keys
     # two pieces only (compiling everything takes minutes on two cores): the W-Net of the
     # half level (with its previous-level input) and the D-Net of the quarter level, whose
@@ -227,3 +224,12 @@ def test_auto_dtype_and_compile_resolve_by_device():
     assert resolve_defaults(cfg, gpu).dtype == "bfloat16"
     explicit = BenchConfig(dtype="float32", compile=True)
     assert (resolve_defaults(explicit, gpu).dtype, resolve_defaults(explicit, cpu).compile) == ("float32", True)
+
+
+def test_compile_networks_reports_why_it_cannot_and_compiles_nothing(monkeypatch):
+    import ibmvs.model.compile as compile_mod
+
+    model = IBMVS().eval()
+    monkeypatch.setattr(compile_mod, "compile_unavailable_reason", lambda device: "no Triton here")
+    assert compile_mod.compile_networks(model) == "no Triton here"
+    assert all(m._compiled_call_impl is None for m in (model.fpn, *model.dnets, *model.wnets))

@@ -24,7 +24,7 @@ from ibmvs.fusion import FusionConfig, fuse_point_cloud
 from ibmvs.geometry import relative_pose
 from ibmvs.model import (IBMVS, ViewCameras, auto_image_chunk, auto_source_chunk, default_dtype, estimate_depth,
                          use_channels_last, use_compile)
-from ibmvs.model.compile import compile_networks, compile_unavailable_reason
+from ibmvs.model.compile import compile_networks
 
 
 def resolve_defaults(cfg: BenchConfig, device: torch.device) -> BenchConfig:
@@ -60,12 +60,8 @@ def _settings(cfg: BenchConfig, model: IBMVS, device: torch.device, warnings: li
     model._graphs.clear(counts=True)  # the report counts this run's captures and replays
     if levers["channels_last"]:
         model.to(memory_format=torch.channels_last)
-    if cfg.compile:
-        reason = compile_unavailable_reason(device)
-        if reason:
-            warnings.append(f"--compile ignored: {reason}")
-        else:
-            compile_networks(model)
+    if cfg.compile and (reason := compile_networks(model)):
+        warnings.append(f"--compile ignored: {reason}")
     try:
         yield
     finally:

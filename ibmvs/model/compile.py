@@ -32,23 +32,24 @@ def compile_unavailable_reason(device: torch.device) -> str | None:
     return None
 
 
-def compile_networks(model: IBMVS, mode: str | None = None) -> list[str]:
-    """Compile ``model``'s FPN, D-Nets and W-Nets in place for inference; returns their names.
+def compile_networks(model: IBMVS, mode: str | None = None) -> str | None:
+    """Compile ``model``'s FPN, D-Nets and W-Nets in place for inference, on the device of its weights.
 
+    Returns None when done, or (compiling nothing) :func:`compile_unavailable_reason`'s one line.
     ``mode``: ``torch.compile``'s mode (None = its default). Compilation errors at the first call
     fall back to eager execution of the failing piece, with PyTorch's warning (``suppress_errors``).
     """
+    reason = compile_unavailable_reason(next(model.parameters()).device)
+    if reason:
+        return reason
     import torch._dynamo
 
     torch._dynamo.config.suppress_errors = True
     # three D-Nets and three W-Nets, each possibly at a few sizes per run
     torch._dynamo.config.cache_size_limit = max(torch._dynamo.config.cache_size_limit, 32)
-    names = []
-    for name, module in (("fpn", model.fpn), *((f"dnets.{l}", m) for l, m in enumerate(model.dnets)),
-                         *((f"wnets.{l}", m) for l, m in enumerate(model.wnets))):
+    for module in (model.fpn, *model.dnets, *model.wnets):
         module.compile(dynamic=False, mode=mode)
-        names.append(name)
-    return names
+    return None
 
 
 __all__ = ["compile_networks", "compile_unavailable_reason"]

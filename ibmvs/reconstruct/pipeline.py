@@ -22,7 +22,7 @@ from ibmvs.io.atomic import atomic_write_text
 from ibmvs.io.dense import write_dense_map
 from ibmvs.io.ply import write_point_cloud, write_vis
 from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, default_dtype, load_model, use_compile
-from ibmvs.model.compile import compile_networks, compile_unavailable_reason
+from ibmvs.model.compile import compile_networks
 from ibmvs.reconstruct.config import DEFAULT_MAX_SIZE, ReconstructConfig
 from ibmvs.reconstruct.depth_stage import DepthEstimator, available_bytes, estimate_view_bytes
 from ibmvs.reconstruct.previews import write_confidence_preview, write_depth_preview
@@ -203,13 +203,9 @@ def _check_input(cfg: ReconstructConfig, dctx: distributed.DistContext, log) -> 
         cfg.dtype = default_dtype(device)
     if cfg.compile is None:
         cfg.compile = use_compile(device)
-    if cfg.compile:
-        reason = compile_unavailable_reason(device)
-        if reason:
-            log(f"warning: --compile ignored: {reason}")
-            cfg.compile = False
-        else:
-            compile_networks(model)
+    if cfg.compile and (reason := compile_networks(model)):
+        log(f"warning: --compile ignored: {reason}")
+        cfg.compile = False
     fusion = FusionConfig.preset(cfg.preset, min_consistent_views=cfg.min_consistent_views,
                                  reproj_error=cfg.reproj_error, rel_depth_error=cfg.rel_depth_error,
                                  confidence_threshold=cfg.min_confidence)

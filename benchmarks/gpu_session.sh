@@ -8,7 +8,10 @@
 #             S{1,2,3}_REUSE samples per rendered scene (default REUSE, default 1); S1_HYP the stage-1
 #             hypotheses (constant, the paper's, by default; near_gt or mixed: see TrainConfig), S1_LR its lr;
 #             WARMUP steps of linear lr warm-up at the start of each stage, default 50: every stage
-#             starts a fresh Adam on weights that already learned something)
+#             starts a fresh Adam on weights that already learned something; SEED the data stream's
+#             seed, default 0: a continuation of shipped weights should take a new one, or it replays
+#             the scenes of the earlier runs; S2_RESUME=1 continues stage 2 from /tmp/run/s2/last.pt of
+#             an earlier call on the same warm machine, with its Adam state, step and settings)
 #   checks    in the background while training: JIT build of the CUDA ops, the GPU tests
 #             (pytest -m gpu), the one-rank NCCL torchrun check (benchmarks/nccl_check.sh; NCCL_CHECK=0 skips)
 #   accuracy  benchmarks/accuracy.py with the weights just trained
@@ -60,7 +63,7 @@ fi
 if has train; then
   RUN=/tmp/run
   COMMON="--data synthetic --device cuda --size ${TRAIN_SIZE:-320x256} --steps 100000 --lr-schedule constant \
-          --grad-clip 1.0 --val-scenes 0 --ckpt-every 100 --no-progress --log-every 20 --warmup ${WARMUP:-50}"
+          --grad-clip 1.0 --val-scenes 0 --ckpt-every 100 --no-progress --log-every 20 --warmup ${WARMUP:-50} --seed ${SEED:-0}"
   S1=${S1_MIN:-2.5}; S2=${S2_MIN:-2.2}; S3=${S3_MIN:-1.6}
   R1="--scene-reuse ${S1_REUSE:-${REUSE:-1}}"; R2="--scene-reuse ${S2_REUSE:-${REUSE:-1}}"; R3="--scene-reuse ${S3_REUSE:-${REUSE:-1}}"
   H1="--hypotheses ${S1_HYP:-constant}"; B1="--batch ${S1_BATCH:-4}"; B2="--batch ${S2_BATCH:-4}"; B3="--batch ${S3_BATCH:-2}"
@@ -75,8 +78,13 @@ if has train; then
         python3 -m ibmvs_cli train --stage 1 --out $RUN/s1 --max-minutes $S1 $B1 $R1 $H1 --lr ${S1_LR:-2e-4} $INIT1 $COMMON
         INIT2="--init $RUN/s1/last.pt"
       fi
-      stamp "train: stage 2"
-      python3 -m ibmvs_cli train --stage 2 --out $RUN/s2 $INIT2 --max-minutes $S2 $B2 $R2 --lr 1e-4 $COMMON
+      if [ "${S2_RESUME:-0}" = 1 ] && [ -f $RUN/s2/last.pt ]; then
+        stamp "train: stage 2 resumed from $RUN/s2/last.pt"
+        python3 -m ibmvs_cli train --stage 2 --out $RUN/s2 --resume --max-minutes $S2 --no-progress
+      else
+        stamp "train: stage 2"
+        python3 -m ibmvs_cli train --stage 2 --out $RUN/s2 $INIT2 --max-minutes $S2 $B2 $R2 --lr 1e-4 $COMMON
+      fi
       if [ "$S3" != 0 ]; then
         stamp "train: stage 3"
         python3 -m ibmvs_cli train --stage 3 --out $RUN/s3 --init $RUN/s2/last.pt --max-minutes $S3 $B3 $R3 --lr 2e-5 $COMMON

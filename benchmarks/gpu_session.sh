@@ -68,6 +68,11 @@ if has train; then
   R1="--scene-reuse ${S1_REUSE:-${REUSE:-1}}"; R2="--scene-reuse ${S2_REUSE:-${REUSE:-1}}"; R3="--scene-reuse ${S3_REUSE:-${REUSE:-1}}"
   H1="--hypotheses ${S1_HYP:-constant}"; B1="--batch ${S1_BATCH:-4}"; B2="--batch ${S2_BATCH:-4}"; B3="--batch ${S3_BATCH:-2}"
   INIT1=""; [ -f carry/init.pt ] && INIT1="--init carry/init.pt"
+  # (say which weights a continuation starts from: a stale carry/init.pt went unnoticed once)
+  if [ -n "$INIT1" ]; then
+    if cmp -s carry/init.pt ibmvs/weights/ibmvs_default.pt; then stamp "train: init carry/init.pt = the shipped weights"
+    else stamp "train: init carry/init.pt, NOT the shipped weights (sha256 $(sha256sum carry/init.pt | cut -c1-16))"; fi
+  fi
   { if [ -f carry/resume_s3.pt ]; then
       stamp "train: stage 3 from carry/resume_s3.pt"
       python3 -m ibmvs_cli train --stage 3 --out $RUN/s3 --init carry/resume_s3.pt --max-minutes $S3 $B3 $R3 --lr 2e-5 $COMMON

@@ -46,8 +46,11 @@ class RecipeStage:
 
 
 #: The default recipe, aimed at about 15 minutes on one H100: stage 1 about 6,
-#: stage 2 about 5, stage 3 about 3 minutes, plus validation. The step counts are estimates (no
-#: GPU timing was available when they were set): the progress bar's ETA of a first call shows the
+#: stage 2 about 5, stage 3 about 3 minutes, plus validation. The step counts were set before any
+#: GPU timing; measured since, at these batch sizes and 320x256 on an H200 (benchmarks/README.md,
+#: "Training throughput"): stage 1 0.154, stage 2 0.23, stage 3 0.127 s per step, i.e. about 4.6,
+#: 3.1 and 1.1 minutes. Continuing trained weights, stage 2 gave the accuracy and short stage-3 runs
+#: lost it (``ibmvs/weights/ibmvs_default.json``); the progress bar's ETA of a first call shows the
 #: real rate; adjust ``max_steps`` before a stage starts (with the cosine schedule a started
 #: stage refuses to resume with another ``max_steps``).
 #: Batches of 4 (2 in stage 3, with S = 4) instead of the paper's 1 keep the GPU busy; the

@@ -164,7 +164,7 @@ def test_stage1_hypothesis_is_constant_and_uniform_in_inverse_depth(tiny_batches
     model = tiny_model()
     seen = []
     decide = model.decide
-    monkeypatch.setattr(model, "decide", lambda ctx, h: seen.append(h.clone()) or decide(ctx, h))
+    monkeypatch.setattr(model, "decide", lambda ctx, h, **kw: seen.append(h.clone()) or decide(ctx, h, **kw))
     cfg = TrainConfig.for_stage(1)
     for k in range(20):
         with torch.no_grad():
@@ -222,7 +222,7 @@ def test_stage2_iterates_without_gradient_across_iterations(tiny_batches, monkey
     model = tiny_model()
     seen = []
     decide = model.decide
-    monkeypatch.setattr(model, "decide", lambda ctx, h: seen.append(h) or decide(ctx, h))
+    monkeypatch.setattr(model, "decide", lambda ctx, h, **kw: seen.append(h) or decide(ctx, h, **kw))
     cfg = TrainConfig.for_stage(2, iterations=4)
     out = STAGE_LOSSES[2](model, tiny_batches[1], cfg, torch.Generator().manual_seed(0))
     assert len(seen) == 4 and len(out.info["per_iteration"]) == 4
@@ -233,6 +233,52 @@ def test_stage2_iterates_without_gradient_across_iterations(tiny_batches, monkey
         assert (seen[t + 1] - seen[t]).abs().max() <= 0.375 / 2 ** (t + 1) + 1e-6
     np.testing.assert_allclose(out.loss.item(), sum(out.info["per_iteration"]).item(), rtol=1e-5)
     out.loss.backward()  # the loss is differentiable through every iteration's decision
+
+
+@pytest.mark.parametrize("stage", [1, 2])
+def test_stages_1_and_2_skip_the_wnets_without_changing_loss_or_gradients(stage, tiny_batches, monkeypatch):
+    """The W-Nets are frozen in stages 1 and 2 and their outputs do not enter the loss, so the
+    stages skip them: the same loss and gradients as a run that evaluates them."""
+    cfg = TrainConfig.for_stage(stage, iterations=3)
+
+    def loss_and_grads(model):
+        trainable_parameters(model, stage)
+        out = STAGE_LOSSES[stage](model, tiny_batches[1], cfg, torch.Generator().manual_seed(3))
+        out.loss.backward()
+        return out.loss.detach(), [p.grad.clone() for p in model.parameters() if p.grad is not None]
+
+    torch.manual_seed(0)
+    skipping = tiny_model()
+    evaluating = tiny_model()
+    evaluating.load_state_dict(skipping.state_dict())
+    wnet_calls = []
+    for wnet in evaluating.wnets:
+        wnet.register_forward_hook(lambda *a: wnet_calls.append(1))
+    decide = evaluating.decide
+    monkeypatch.setattr(evaluating, "decide", lambda ctx, h, **kw: decide(ctx, h))  # always with W-Nets
+    loss_a, grads_a = loss_and_grads(skipping)
+    loss_b, grads_b = loss_and_grads(evaluating)
+    assert wnet_calls  # the reference run did evaluate them
+    torch.testing.assert_close(loss_a, loss_b, rtol=0, atol=0)
+    assert len(grads_a) == len(grads_b) > 0
+    for a, b in zip(grads_a, grads_b):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_decide_without_weights_gives_the_same_masks(tiny_batches):
+    torch.manual_seed(0)
+    model = tiny_model().eval()
+    model.source_chunk = 1  # the chunked path concatenates per-source parts
+    batch = tiny_batches[2]
+    from ibmvs.train.stages import _context
+    with torch.no_grad():
+        ctx = _context(model, batch)
+        hyp = torch.full((1, 1, H, W), 0.5)
+        full, masks_only = model.decide(ctx, hyp), model.decide(ctx, hyp, weights=False)
+    assert ctx.chunk == 1
+    for a, b in zip(full, masks_only):
+        assert b.weights_logit is None and a.weights_logit.shape == a.masks.shape
+        torch.testing.assert_close(a.masks, b.masks, rtol=0, atol=0)
 
 
 class FakeNet(torch.nn.Module):

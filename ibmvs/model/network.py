@@ -86,10 +86,11 @@ def repeat_per_source(x: torch.Tensor, n: int) -> torch.Tensor:
 
 @dataclass
 class LevelOutput:
-    """One level's output for all sources: masks ``B_s`` and W-Net outputs ``w_s``, ``[B, S, h, w]``."""
+    """One level's output for all sources: masks ``B_s`` and W-Net outputs ``w_s``, ``[B, S, h, w]``
+    (``weights_logit`` is None when :meth:`IBMVS.decide` skipped the W-Nets)."""
 
     masks: torch.Tensor
-    weights_logit: torch.Tensor
+    weights_logit: torch.Tensor | None
 
 
 @dataclass
@@ -198,22 +199,27 @@ class IBMVS(nn.Module):
         return Context(B, S, (H, W), chunk, ref_terms, src_pyramids, grid_cams)
 
     # ------------------------------------------------------------------ one decision
-    def decide(self, ctx: Context, inv_depth: torch.Tensor) -> list[LevelOutput]:
+    def decide(self, ctx: Context, inv_depth: torch.Tensor, weights: bool = True) -> list[LevelOutput]:
         """D-Net and W-Net at the three levels for hypothesis ``inv_depth [B, 1, H, W]``.
 
         Returns per level ``l`` (quarter, half, full) the masks ``B_s`` and W-Net outputs
         ``w_s``, each ``[B, S, H / 2^(2-l), W / 2^(2-l)]``. The sources are independent here; they
         run in batches of ``ctx.chunk`` (set by :meth:`prepare` from :attr:`source_chunk`).
+        ``weights=False`` skips the W-Nets (``weights_logit`` is None; the masks are the same):
+        training stages 1 and 2, whose losses do not see them (a stage-2 step at 320x256 on the
+        2-core CPU: 7.75 s instead of 8.27, best of three; not yet timed on a GPU).
         """
         S, chunk = ctx.S, ctx.chunk
         h = downscale_pyramid(inv_depth.detach().float(), NUM_LEVELS + 2)
-        parts = [self._decide_sources(ctx, h, s0, min(s0 + chunk, S)) for s0 in range(0, S, chunk)]
+        parts = [self._decide_sources(ctx, h, s0, min(s0 + chunk, S), weights) for s0 in range(0, S, chunk)]
         if len(parts) == 1:
             return parts[0]
-        return [LevelOutput(torch.cat([p[l].masks for p in parts], 1), torch.cat([p[l].weights_logit for p in parts], 1))
+        return [LevelOutput(torch.cat([p[l].masks for p in parts], 1),
+                            torch.cat([p[l].weights_logit for p in parts], 1) if weights else None)
                 for l in range(NUM_LEVELS)]
 
-    def _decide_sources(self, ctx: Context, hyp: list[torch.Tensor], s0: int, s1: int) -> list[LevelOutput]:
+    def _decide_sources(self, ctx: Context, hyp: list[torch.Tensor], s0: int, s1: int,
+                        weights: bool = True) -> list[LevelOutput]:
         """:meth:`decide` for the sources ``s0 <= s < s1`` only; ``hyp``: the hypothesis pyramid ``[B, 1, ...]``."""
         B, S, n = ctx.B, ctx.S, s1 - s0
         h = [repeat_per_source(x, n) for x in hyp]
@@ -225,10 +231,13 @@ class IBMVS(nn.Module):
             src = [select_sources(x, B, S, s0, s1) for x in ctx.src_pyramids[l]]
             with record_function(f"ibmvs.dnet{l}"):
                 mask, fo_d = self.dnets[l](ref_terms, src, h[e:e + 3], cams[e:e + 3], fo_d)
-            with record_function(f"ibmvs.wnet{l}"):
-                w, fo_w = self.wnets[l](ops.entropy(mask, self.cfg.entropy_eps).to(mask.dtype), fo_w)
             hl, wl = mask.shape[-2:]
-            out.append(LevelOutput(mask.view(B, n, hl, wl), w.view(B, n, hl, wl)))
+            w = None
+            if weights:
+                with record_function(f"ibmvs.wnet{l}"):
+                    w, fo_w = self.wnets[l](ops.entropy(mask, self.cfg.entropy_eps).to(mask.dtype), fo_w)
+                w = w.view(B, n, hl, wl)
+            out.append(LevelOutput(mask.view(B, n, hl, wl), w))
         return out
 
     # ------------------------------------------------------------------ the algorithm

@@ -100,7 +100,7 @@ def stage1_loss(model: IBMVS, batch: dict, cfg: TrainConfig, rand: torch.Generat
     gt = ground_truth_pyramid(batch["ref_depth"])
     ctx = _context(model, batch)
     hyp = stage1_hypotheses(batch, gt, cfg, rand)
-    levels = model.decide(ctx, hyp)
+    levels = model.decide(ctx, hyp, weights=False)  # (the W-Nets are frozen and unused here)
     terms = multilevel_loss([lv.masks for lv in levels], hyp, gt, cfg.level_weights, cfg.prob_eps)
     return StageLoss(terms.total, terms.levels)
 
@@ -154,7 +154,7 @@ def stage2_loss(model: IBMVS, batch: dict, cfg: TrainConfig, rand: torch.Generat
     hyp = ((D_max + D_min) / 2).view(-1, 1, 1, 1).expand(B, 1, H, W).contiguous()  # H^0
     acc, per_iteration = None, []
     for t in range(cfg.iterations):
-        levels = model.decide(ctx, hyp)  # B^t at all levels
+        levels = model.decide(ctx, hyp, weights=False)  # B^t at all levels (no W-Net: unused, frozen)
         terms = multilevel_loss([lv.masks for lv in levels], hyp, gt, cfg.level_weights, cfg.prob_eps)  # L^t
         acc = _accumulate(acc, terms)
         per_iteration.append(terms.total.detach())

@@ -18,7 +18,7 @@ from ibmvs.train.config import TrainConfig
 from ibmvs.train.losses import ground_truth_pyramid, gt_mask, multilevel_loss
 from ibmvs.train.loop import BatchStream, Trainer
 from ibmvs.geometry import inverse_depth_range
-from ibmvs.train.stages import STAGE_LOSSES, pick_sources, stage1_hypotheses, trainable_parameters
+from ibmvs.train.stages import STAGE_LOSSES, _context, pick_sources, stage1_hypotheses, trainable_parameters
 from tests.test_model import rig_cameras, small_rig
 
 H, W = 32, 32
@@ -253,7 +253,7 @@ def test_stages_1_and_2_skip_the_wnets_without_changing_loss_or_gradients(stage,
     evaluating.load_state_dict(skipping.state_dict())
     wnet_calls = []
     for wnet in evaluating.wnets:
-        wnet.register_forward_hook(lambda *a: wnet_calls.append(1))
+        wnet.register_forward_hook(lambda *_: wnet_calls.append(1))
     decide = evaluating.decide
     monkeypatch.setattr(evaluating, "decide", lambda ctx, h, **kw: decide(ctx, h))  # always with W-Nets
     loss_a, grads_a = loss_and_grads(skipping)
@@ -270,7 +270,6 @@ def test_decide_without_weights_gives_the_same_masks(tiny_batches):
     model = tiny_model().eval()
     model.source_chunk = 1  # the chunked path concatenates per-source parts
     batch = tiny_batches[2]
-    from ibmvs.train.stages import _context
     with torch.no_grad():
         ctx = _context(model, batch)
         hyp = torch.full((1, 1, H, W), 0.5)

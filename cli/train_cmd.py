@@ -54,9 +54,24 @@ def _overrides(ctx: click.Context, params: dict, explicit_only: bool) -> dict:
         except ValueError:
             raise InputError(f"--features: expected three integers such as 32,16,8, got {params['features']!r}") from None
     if params["kinds"] is not None and (not explicit_only or ctx.get_parameter_source("kinds") == ParameterSource.COMMANDLINE):
-        kinds = tuple(k.strip() for k in params["kinds"].split(",") if k.strip())
-        out["kinds"], out["kind_weights"] = kinds, (1.0,) * len(kinds)
+        out["kinds"], out["kind_weights"] = _kinds(params["kinds"])
     return out
+
+
+def _kinds(text: str) -> tuple[tuple[str, ...], tuple[float, ...]]:
+    """``"object,room"`` (equal shares) or ``"object:1,room:2"`` -> the kinds and their relative weights."""
+    kinds, weights = [], []
+    for item in (x.strip() for x in text.split(",")):
+        if not item:
+            continue
+        name, sep, weight = item.partition(":")
+        try:
+            w = float(weight) if sep else 1.0
+        except ValueError:
+            raise InputError(f"--kinds: expected KIND or KIND:WEIGHT such as room:2, got {item!r}") from None
+        kinds.append(name.strip())
+        weights.append(w)
+    return tuple(kinds), tuple(weights)
 
 
 def resolve_config(ctx: click.Context, params: dict) -> TrainConfig:
@@ -96,7 +111,7 @@ def resolve_config(ctx: click.Context, params: dict) -> TrainConfig:
               help="Linear learning-rate warm-up over the first K steps (default 0: none, the paper's).")
 @click.option("--sources", type=click.IntRange(min=1), default=None, help="Source views S (paper: 1, 1, 4).")
 @click.option("--iterations", type=click.IntRange(min=1), default=None, help="Iterations T of stages 2 and 3 (paper: 8).")
-@click.option("--kinds", default=None, help="Synthetic scene kinds, e.g. object,room.")
+@click.option("--kinds", default=None, help="Synthetic scene kinds, e.g. object,room; KIND:WEIGHT sets their shares, e.g. object:1,room:2.")
 @click.option("--seed", type=click.IntRange(min=0), default=None, help="Seed of the initialisation and the data stream.")
 @click.option("--grad-clip", type=click.FloatRange(min=0), default=None, help="Clip the gradient norm (0: off).")
 @click.option("--amp/--no-amp", default=None, help="bfloat16 autocast on CUDA (default on).")

@@ -516,3 +516,25 @@ def test_cli_train_bad_option_is_one_line_error(tmp_path):
                            "--size", "50x32", "--device", "cpu"], capture_output=True, text=True)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == ["error: training config: width must be a positive multiple of 16, got 50"]
+
+
+def test_cli_train_kind_weights(tmp_path):
+    from ibmvs.data.datasets.synthetic_stream import SyntheticDataset
+    from ibmvs_cli.main import cli
+
+    out = tmp_path / "run"
+    res = CliRunner().invoke(cli, ["train", "--stage", "1", "--out", str(out), "--steps", "1", "--size", "48x32",
+                                   "--device", "cpu", "--val-scenes", "0", "--no-progress", "--features", "8,4,2",
+                                   "--kinds", "object:1, room:3"])
+    assert res.exit_code == 0, res.output
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["kinds"] == ["object", "room"] and cfg["kind_weights"] == [1.0, 3.0]
+    # the stream draws the kinds in those shares (2000 scenes: the binomial sd of the share is 0.01)
+    ds = SyntheticDataset(tuple(cfg["kinds"]), kind_weights=cfg["kind_weights"], width=48, height=32)
+    rooms = sum(ds.scene(i)[0] == "room" for i in range(2000)) / 2000
+    assert abs(rooms - 0.75) < 0.04
+    proc = subprocess.run([sys.executable, "-m", "ibmvs_cli", "train", "--stage", "1", "--out", str(tmp_path / "r"),
+                           "--kinds", "object,room:x", "--device", "cpu"], capture_output=True, text=True)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == ["error: --kinds: expected KIND or KIND:WEIGHT such as room:2, got 'room:x'"]
+    assert not (tmp_path / "r").exists()  # nothing written for bad input

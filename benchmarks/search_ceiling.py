@@ -1,0 +1,90 @@
+"""How accurate IB-MVS could be with every decision right, on the scenes of ``accuracy.py``.
+
+    python benchmarks/search_ceiling.py [--scenes 4] [--iterations 8,9] [--out FILE]
+
+The T iterations of Sec. 3.2 are a binary search in inverse depth: ``H^0`` is the middle of the
+range and ``H^{t+1} = H^t - ΔR^t (2 B^t - 1)`` with ``ΔR^t = R / 2^(t+1)``. Here ``B^t`` is the
+oracle's hard decision (1 where the GT inverse depth lies beyond ``H^t`` in the direction of
+``D_min = 1 / d_min``), so ``H^T`` is as close to the GT as T steps allow. The scenes, seeds,
+sizes and depth ranges are those of ``benchmarks/accuracy.py`` (held-out synthetic scenes and the
+Middlebury motorcycle), and the metrics are its metrics (:func:`ibmvs.eval.depth.depth_metrics`).
+If this ceiling is far above the network's figures, the search's resolution is not what limits
+them; the decisions are.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+import numpy as np
+import torch
+
+from ibmvs.data.datasets import synthetic_sample
+from ibmvs.eval.depth import depth_metrics
+from ibmvs.geometry import inverse_depth_range
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from accuracy import AccuracyConfig, held_out_seeds  # noqa: E402  (the benchmark's own seeds and sizes)
+
+
+def oracle_depth(gt: torch.Tensor, depth_min: float, depth_max: float, iterations: int) -> torch.Tensor:
+    """``1 / H^T`` of the update with every decision right, ``gt [H, W]`` (0 = invalid), float64."""
+    d_min_inv, _, R = inverse_depth_range(torch.tensor(depth_min, dtype=torch.float64),
+                                          torch.tensor(depth_max, dtype=torch.float64))
+    gt_inv = torch.where(gt > 0, 1.0 / gt.clamp_min(1e-12), torch.zeros_like(gt))
+    H = torch.full_like(gt, float(d_min_inv + R))  # the middle: (D_min + D_max) / 2
+    for t in range(iterations):
+        step = R / 2 ** (t + 1)  # negative
+        B = (gt_inv > H).to(gt.dtype)  # towards D_min (larger inverse depth) = "nearer"
+        H = H - step * (2 * B - 1)
+    return 1.0 / H
+
+
+@click.command()
+@click.option("--scenes", default=4, show_default=True, help="Held-out synthetic scenes per kind.")
+@click.option("--iterations", default="8,9", show_default=True, help="Comma-separated T values.")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Also write the JSON here.")
+def main(scenes, iterations, out):
+    cfg = AccuracyConfig(scenes=scenes)
+    Ts = [int(x) for x in iterations.split(",")]
+    samples = []
+    if cfg.motorcycle:
+        from ibmvs.data.middlebury import load_stereo_motorcycle  # noqa: PLC0415
+
+        samples.append(("motorcycle", None, load_stereo_motorcycle()))
+    for kind in cfg.kinds:
+        for seed in held_out_seeds(kind, cfg.scenes, cfg.seed_base):
+            samples.append((kind, seed, synthetic_sample(kind, seed, cfg.num_src, cfg.width, cfg.height)))
+    per_view, pooled = [], {}
+    for data, seed, s in samples:
+        gt = s["ref_depth"].double()
+        d_min, d_max = float(s["depth_min"]), float(s["depth_max"])
+        row = {"data": data, "seed": seed, "size": list(gt.shape[::-1]), "depth_range": [d_min, d_max]}
+        for T in Ts:
+            pred = oracle_depth(gt, d_min, d_max, T).numpy()
+            m = depth_metrics(pred, gt.numpy())
+            row[f"T={T}"] = {"under_1": m["under"]["1%"], "under_2": m["under"]["2%"], "under_5": m["under"]["5%"],
+                             "abs_rel": m["abs_rel"]}
+            pooled.setdefault((data, T), []).append((pred, gt.numpy()))
+        per_view.append(row)
+        print(data, seed, {k: v for k, v in row.items() if k.startswith("T=")}, file=sys.stderr)
+    results = {}
+    for (data, T), pairs in pooled.items():  # pixel-pooled per data kind, as accuracy.py
+        m = depth_metrics(np.concatenate([p.ravel() for p, _ in pairs])[None],
+                          np.concatenate([g.ravel() for _, g in pairs])[None])
+        results.setdefault(data, {})[f"T={T}"] = {"under_1": m["under"]["1%"], "under_2": m["under"]["2%"],
+                                                  "under_5": m["under"]["5%"], "abs_rel": m["abs_rel"]}
+    report = {"command": "python benchmarks/search_ceiling.py " + " ".join(sys.argv[1:]),
+              "setting": f"accuracy.py's scenes ({cfg.width}x{cfg.height}, seeds from {cfg.seed_base}, "
+                         f"{cfg.scenes} per kind, motorcycle 741x500), every decision right",
+              "results": results, "per_view": per_view}
+    text = json.dumps(report, indent=1)
+    if out:
+        out.write_text(text + "\n", encoding="utf-8")
+    click.echo(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,22 +1,17 @@
 """benchmarks/decision_scale.py: its source projection and matching oracle on analytic cases."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 import torch
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "decision_scale.py"
+from tests.benchmark_script import load_benchmark
+
 F, CX, CY, H, W = 40.0, 24.0, 16.0, 32, 48
 
 
 @pytest.fixture(scope="module")
 def script():
-    spec = importlib.util.spec_from_file_location("decision_scale", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("decision_scale")
 
 
 def stereo_sample(ref_image: torch.Tensor, src_image: torch.Tensor, tx: float) -> dict:

@@ -61,14 +61,11 @@ def test_memory_allocated_before_the_call_is_not_counted():
 def test_tensor_peak_script_reports_each_configuration(tmp_path, one_cpu_thread):
     """benchmarks/tensor_peak.py on a tiny view: one row per configuration, chunks as asked, and
     the peak at least the FPN features of the five images (which outlive the encoding)."""
-    import importlib.util
     import json
-    from pathlib import Path
 
-    script = Path(__file__).resolve().parents[1] / "benchmarks" / "tensor_peak.py"
-    spec = importlib.util.spec_from_file_location("tensor_peak", script)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    from tests.benchmark_script import load_benchmark
+
+    module = load_benchmark("tensor_peak")
     out = tmp_path / "peak.json"
     assert module.main(["--resolution", "64x48", "--configs", "0,2", "--json", str(out)]) == 0
     result = json.loads(out.read_text())

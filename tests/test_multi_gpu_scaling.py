@@ -1,9 +1,7 @@
 """benchmarks/multi_gpu_scaling.py on the CPU: gloo ranks stand in for GPUs (tiny scene, tiny network)."""
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,20 +9,12 @@ import torch
 
 from ibmvs.io import read_point_cloud, write_point_cloud
 from ibmvs.model import IBMVS, ModelConfig, save_checkpoint
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "multi_gpu_scaling.py"
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location("multi_gpu_scaling", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from tests.benchmark_script import load_benchmark
 
 
 @pytest.fixture(scope="module")
 def scaling():
-    return load_script()
+    return load_benchmark("multi_gpu_scaling")
 
 
 def test_speedups_are_ratios_to_the_first_run(scaling):

@@ -1,25 +1,15 @@
 """benchmarks/search_ceiling.py: the perfect-decision binary search against its closed form."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import torch
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "search_ceiling.py"
-
-
-def _module():
-    spec = importlib.util.spec_from_file_location("search_ceiling", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from tests.benchmark_script import load_benchmark
 
 
 def test_oracle_lands_on_the_centre_of_the_gt_bin():
     """With every decision right, H^T is the centre of the one of 2^T equal inverse-depth bins of
     [1/d_max, 1/d_min] that holds the GT, so it is within |range| / 2^(T+1) of the GT."""
-    oracle_depth = _module().oracle_depth
+    oracle_depth = load_benchmark("search_ceiling").oracle_depth
     d_min, d_max, T = 0.7, 9.0, 8
     g = torch.Generator().manual_seed(3)
     inv = 1 / d_max + (1 / d_min - 1 / d_max) * torch.rand(64, 48, generator=g, dtype=torch.float64)

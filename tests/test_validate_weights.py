@@ -1,26 +1,20 @@
 """benchmarks/validate_weights.py's --sharpen experiment: what the update receives instead of B."""
 from __future__ import annotations
 
-import importlib.util
 import math
-from pathlib import Path
 
 import pytest
 import torch
 
 import ibmvs.ops
 from ibmvs.ops import _torch_impl as ref
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "validate_weights.py"
+from tests.benchmark_script import load_benchmark
 
 
 @pytest.fixture
 def script(monkeypatch):
     monkeypatch.setattr(ibmvs.ops, "hypothesis_update", ibmvs.ops.hypothesis_update)  # restored afterwards
-    spec = importlib.util.spec_from_file_location("validate_weights", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("validate_weights")
 
 
 @pytest.mark.parametrize("k", [2.0, math.inf])

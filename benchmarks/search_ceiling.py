@@ -7,7 +7,7 @@ range and ``H^{t+1} = H^t - ΔR^t (2 B^t - 1)`` with ``ΔR^t = R / 2^(t+1)``. He
 oracle's hard decision (1 where the GT inverse depth lies beyond ``H^t`` in the direction of
 ``D_min = 1 / d_min``), so ``H^T`` is as close to the GT as T steps allow. The scenes, seeds,
 sizes and depth ranges are those of ``benchmarks/accuracy.py`` (held-out synthetic scenes and the
-Middlebury motorcycle), and the metrics are its metrics (:func:`ibmvs.eval.depth.depth_metrics`).
+Middlebury motorcycle), and so are the metrics (its ``Collector``: per view and pixel-pooled per data kind).
 If this ceiling is far above the network's figures, the search's resolution is not what limits
 them; the decisions are.
 """
@@ -18,15 +18,13 @@ import sys
 from pathlib import Path
 
 import click
-import numpy as np
 import torch
 
 from ibmvs.data.datasets import synthetic_sample
-from ibmvs.eval.depth import depth_metrics
 from ibmvs.geometry import inverse_depth_range
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from accuracy import AccuracyConfig, held_out_seeds  # noqa: E402  (the benchmark's own seeds and sizes)
+from accuracy import AccuracyConfig, Collector, held_out_seeds  # noqa: E402  (the benchmark's seeds, sizes, metrics)
 
 
 def oracle_depth(gt: torch.Tensor, depth_min: float, depth_max: float, iterations: int) -> torch.Tensor:
@@ -57,25 +55,19 @@ def main(scenes, iterations, out):
     for kind in cfg.kinds:
         for seed in held_out_seeds(kind, cfg.scenes, cfg.seed_base):
             samples.append((kind, seed, synthetic_sample(kind, seed, cfg.num_src, cfg.width, cfg.height)))
-    per_view, pooled = [], {}
+    per_view, col = [], Collector()
     for data, seed, s in samples:
         gt = s["ref_depth"].double()
         d_min, d_max = float(s["depth_min"]), float(s["depth_max"])
         row = {"data": data, "seed": seed, "size": list(gt.shape[::-1]), "depth_range": [d_min, d_max]}
         for T in Ts:
-            pred = oracle_depth(gt, d_min, d_max, T).numpy()
-            m = depth_metrics(pred, gt.numpy())
-            row[f"T={T}"] = {"under_1": m["under"]["1%"], "under_2": m["under"]["2%"], "under_5": m["under"]["5%"],
-                             "abs_rel": m["abs_rel"]}
-            pooled.setdefault((data, T), []).append((pred, gt.numpy()))
+            row[f"T={T}"] = col.add(data, f"T={T}", oracle_depth(gt, d_min, d_max, T).numpy(), gt.numpy(), 0.0)
         per_view.append(row)
         print(data, seed, {k: v for k, v in row.items() if k.startswith("T=")}, file=sys.stderr)
-    results = {}
-    for (data, T), pairs in pooled.items():  # pixel-pooled per data kind, as accuracy.py
-        m = depth_metrics(np.concatenate([p.ravel() for p, _ in pairs])[None],
-                          np.concatenate([g.ravel() for _, g in pairs])[None])
-        results.setdefault(data, {})[f"T={T}"] = {"under_1": m["under"]["1%"], "under_2": m["under"]["2%"],
-                                                  "under_5": m["under"]["5%"], "abs_rel": m["abs_rel"]}
+    results = col.results()  # pixel-pooled per data kind, as accuracy.py's table
+    for methods in results.values():
+        for m in methods.values():
+            del m["seconds_per_view"]  # nothing is timed here
     report = {"command": "python benchmarks/search_ceiling.py " + " ".join(sys.argv[1:]),
               "setting": f"accuracy.py's scenes ({cfg.width}x{cfg.height}, seeds from {cfg.seed_base}, "
                          f"{cfg.scenes} per kind, motorcycle 741x500), every decision right",

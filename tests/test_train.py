@@ -538,3 +538,6 @@ def test_cli_train_kind_weights(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == ["error: --kinds: expected KIND or KIND:WEIGHT such as room:2, got 'room:x'"]
     assert not (tmp_path / "r").exists()  # nothing written for bad input
+    for weights in ((1.0, math.inf), (1.0, math.nan), (1.0, -1.0), (0.0, 0.0)):  # refused before any scene is drawn
+        with pytest.raises(InputError, match="kind_weights"):
+            TrainConfig.for_stage(1, kind_weights=weights)

@@ -191,9 +191,9 @@ class TrainConfig:
                 bad(name, "is not set (build the config with TrainConfig.for_stage)")
         if not self.kinds or any(k not in SYNTHETIC_KINDS for k in self.kinds):
             bad("kinds", f"must be a non-empty subset of {SYNTHETIC_KINDS}, got {self.kinds}")
-        if len(self.kind_weights) != len(self.kinds) or any(not (w >= 0) for w in self.kind_weights) \
-                or sum(self.kind_weights) <= 0:
-            bad("kind_weights", f"must be one non-negative weight per kind (not all 0), got {self.kind_weights}")
+        if len(self.kind_weights) != len(self.kinds) \
+                or any(not (0 <= w < math.inf) for w in self.kind_weights) or sum(self.kind_weights) <= 0:
+            bad("kind_weights", f"must be one finite non-negative weight per kind (not all 0), got {self.kind_weights}")
         for name in ("width", "height"):
             v = getattr(self, name)
             if v < 16 or v % 16:

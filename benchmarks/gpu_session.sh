@@ -12,6 +12,9 @@
 #             seed, default 0: a continuation of shipped weights should take a new one, or it replays
 #             the scenes of the earlier runs; KINDS the scene mix, e.g. object:1,room:2 (default equal shares); S2_RESUME=1 continues stage 2 from /tmp/run/s2/last.pt of
 #             an earlier call on the same warm machine, with its Adam state, step and settings)
+#             VAL_SCENES (default 6) held-out scenes per kind validated every VAL_EVERY (default 150) steps and at
+#             the start of a run from a checkpoint; the best-scoring weights of each stage are exported too
+#             (weights_s2_best_fp16.pt, weights_best_fp16.pt; VAL_SCENES=0 turns this off)
 #   checks    in the background while training: JIT build of the CUDA ops, the GPU tests
 #             (pytest -m gpu), the one-rank NCCL torchrun check (benchmarks/nccl_check.sh; NCCL_CHECK=0 skips)
 #   accuracy  benchmarks/accuracy.py with the weights just trained
@@ -58,7 +61,7 @@ fi
 if has train; then
   RUN=/tmp/run
   COMMON="--data synthetic --device cuda --size ${TRAIN_SIZE:-320x256} --steps 100000 --lr-schedule constant \
-          --grad-clip 1.0 --val-scenes 0 --ckpt-every 100 --no-progress --log-every 20 --warmup ${WARMUP:-50} --seed ${SEED:-0} ${KINDS:+--kinds $KINDS}"
+          --grad-clip 1.0 --val-scenes ${VAL_SCENES:-6} --val-every ${VAL_EVERY:-150} --ckpt-every 100 --no-progress --log-every 20 --warmup ${WARMUP:-50} --seed ${SEED:-0} ${KINDS:+--kinds $KINDS}"
   S1=${S1_MIN:-2.5}; S2=${S2_MIN:-2.2}; S3=${S3_MIN:-1.6}
   R1="--scene-reuse ${S1_REUSE:-${REUSE:-1}}"; R2="--scene-reuse ${S2_REUSE:-${REUSE:-1}}"; R3="--scene-reuse ${S3_REUSE:-${REUSE:-1}}"
   H1="--hypotheses ${S1_HYP:-constant}"; B1="--batch ${S1_BATCH:-4}"; B2="--batch ${S2_BATCH:-4}"; B3="--batch ${S3_BATCH:-2}"
@@ -98,8 +101,9 @@ if has train; then
   python3 - "$RUN" "$OUT" <<'PY'
 import sys, torch, pathlib
 run, out = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])
-for stage, name in (("s3", "weights_fp16.pt"), ("s2", "weights_s2_fp16.pt")):
-    cands = [p for p in (run / stage / "final.pt", run / stage / "last.pt") if p.is_file()]
+for stage, name, files in (("s3", "weights_fp16.pt", ("final.pt", "last.pt")), ("s2", "weights_s2_fp16.pt", ("final.pt", "last.pt")),
+                           ("s3", "weights_best_fp16.pt", ("best.pt",)), ("s2", "weights_s2_best_fp16.pt", ("best.pt",))):
+    cands = [run / stage / f for f in files if (run / stage / f).is_file()]
     if not cands:
         continue
     p = torch.load(cands[0], map_location="cpu", weights_only=True)
@@ -107,7 +111,7 @@ for stage, name in (("s3", "weights_fp16.pt"), ("s2", "weights_s2_fp16.pt")):
     keep["state_dict"] = {k: (v.half() if v.is_floating_point() else v) for k, v in p["state_dict"].items()}
     keep["source"] = str(cands[0])
     torch.save(keep, out / name)
-    print("exported", cands[0], "step", p.get("step"), "->", name)
+    print("exported", cands[0], "step", p.get("step"), "score", p.get("score"), "->", name)
 PY
   pack
 fi

@@ -444,6 +444,56 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path):
         Trainer(_trainer_cfg(stage=2, lr=5e-4), tmp_path / "b", resume=True, progress=False, log=lambda m: None, dataset=data)
 
 
+def _scripted_validation(monkeypatch, scores):
+    """Replace the validation by one that returns ``scores`` in turn (object and room alike) and
+    keeps a copy of the weights it saw; returns the list of those copies."""
+    import ibmvs.train.loop as loop
+    seen, it = [], iter(scores)
+
+    def fake_validate(model, scenes, iterations, amp=False):
+        seen.append({k: v.detach().clone() for k, v in model.state_dict().items()})
+        s = next(it)
+        m = {"under_1": s, "under_2": s, "under_5": s, "abs_rel": 1 - s, "num_valid": 1}
+        return {"object": m, "room": dict(m, under_1=s / 2), "all": m}  # score = 0.75 s
+
+    monkeypatch.setattr(loop, "validate", fake_validate)
+    monkeypatch.setattr(loop, "validation_scenes", lambda *a, **k: [])
+    return seen
+
+
+def test_best_checkpoint_keeps_the_best_validated_weights_across_a_resume(tmp_path, monkeypatch):
+    data = ListDataset([tiny_sample(1, seed=k) for k in range(3)])
+    t1 = Trainer(_trainer_cfg(stage=1, max_steps=1), tmp_path / "s1", progress=False, log=lambda m: None, dataset=data)
+    t1.run()
+    init = str(tmp_path / "s1" / "final.pt")
+    # validations at steps 0 (the init), 1, 2 | resume | 3, 4 (the end); step 2 scores best until step 4
+    seen = _scripted_validation(monkeypatch, [0.3, 0.2, 0.6, 0.5, 0.8])
+    cfg = _trainer_cfg(stage=2, init=init, validate_every=1, val_scenes=1)
+    logs = []
+    first = Trainer(cfg, tmp_path / "b", progress=False, log=logs.append, dataset=data)
+    first.run(stop_at=2)
+    best = torch.load(tmp_path / "b" / "best.pt", weights_only=True)
+    assert best["step"] == 2 and best["score"] == pytest.approx(0.45)
+    assert best["validation"]["object"]["under_1"] == 0.6
+    for k, v in load_model(tmp_path / "b" / "best.pt").state_dict().items():
+        assert torch.equal(v, seen[2][k]), k
+    assert any(not torch.equal(seen[0][k], seen[2][k]) for k in seen[0])  # the step-0 validation saw the init
+    assert sum("(best so far)" in m for m in logs) == 2  # steps 0 and 2
+    second = Trainer(cfg, tmp_path / "b", resume=True, progress=False, log=lambda m: None, dataset=data)
+    assert second.best_score == pytest.approx(0.45)
+    second.run(stop_at=3)  # step 3 scores 0.5 < 0.6: best.pt stays
+    assert torch.load(tmp_path / "b" / "best.pt", weights_only=True)["step"] == 2
+    Trainer(cfg, tmp_path / "b", resume=True, progress=False, log=lambda m: None, dataset=data).run()
+    best = torch.load(tmp_path / "b" / "best.pt", weights_only=True)
+    assert best["step"] == 4 and best["score"] == pytest.approx(0.6)
+    final = load_model(tmp_path / "b" / "final.pt").state_dict()
+    for k, v in load_model(tmp_path / "b" / "best.pt").state_dict().items():
+        assert torch.equal(v, final[k]), k
+    # a fresh run in the same folder does not inherit the old best.pt; without validation it writes none
+    Trainer(_trainer_cfg(stage=2, init=init), tmp_path / "b", progress=False, log=lambda m: None, dataset=data).run()
+    assert not (tmp_path / "b" / "best.pt").exists()
+
+
 def test_stage1_and_2_leave_wnet_untouched_and_stage3_trains_it(tmp_path):
     data = ListDataset([tiny_sample(2, seed=k) for k in range(2)])
     for stage in (1, 3):

@@ -21,6 +21,10 @@ Run folder: ``config.json`` (the resolved :class:`TrainConfig`), ``metrics.jsonl
 object per line: ``{"type": "train", "step", "loss", "levels", "lr", "time", ...}`` and
 ``{"type": "val", "step", "<kind>": {...}}``), ``last.pt`` (resumable checkpoint) and, once
 ``max_steps`` are done, ``final.pt`` (a normal checkpoint for :func:`ibmvs.model.load_model`).
+With validation during the run (``validate_every``), ``best.pt`` holds the weights that scored
+best so far (:func:`ibmvs.train.validation.validation_score`, the mean share under 1 %); a run
+initialised from a checkpoint (``init``) validates it first, so ``best.pt`` is never worse on
+the validation scenes than where the run started.
 """
 from __future__ import annotations
 
@@ -45,9 +49,9 @@ from ibmvs.model.config import ModelConfig
 from ibmvs.model.network import IBMVS
 from ibmvs.train.config import TrainConfig
 from ibmvs.train.stages import TrainingStep, trainable_parameters
-from ibmvs.train.validation import format_validation, validate, validation_scenes
+from ibmvs.train.validation import format_validation, validate, validation_scenes, validation_score
 
-LAST, FINAL, CONFIG, METRICS = "last.pt", "final.pt", "config.json", "metrics.jsonl"
+LAST, FINAL, BEST, CONFIG, METRICS = "last.pt", "final.pt", "best.pt", "config.json", "metrics.jsonl"
 
 
 # ------------------------------------------------------------------------------------ pieces
@@ -238,9 +242,15 @@ class Trainer:
         self.step = 0
         self.elapsed = 0.0  # training seconds over all invocations
         self.last_validation: dict | None = None
+        self.best_score = -math.inf  # validation_score of best.pt
         self.skipped_steps = 0
         last = self.run_dir / LAST
         payload = read_checkpoint(last) if resume and last.is_file() else None
+        best = self.run_dir / BEST
+        if payload is not None and best.is_file():
+            self.best_score = float(read_checkpoint(best).get("score", -math.inf))
+        elif payload is None and best.is_file() and self.dist.is_main:
+            best.unlink()  # an earlier run's; this one starts afresh
         if payload is not None:
             saved = TrainConfig.from_dict(payload["train_config"])
             diff = cfg.stream_differences(saved)
@@ -365,7 +375,15 @@ class Trainer:
         result = validate(self.model, self._val_scenes, cfg.val_iterations or cfg.iterations, cfg.amp)
         self.last_validation = result
         self._metrics({"type": "val", "step": self.step, "stage": cfg.stage, **result})
-        self.log(f"validation at step {self.step}: {format_validation(result)}")
+        score = validation_score(result)
+        better = score > self.best_score
+        self.log(f"validation at step {self.step}: {format_validation(result)}" + (" (best so far)" if better else ""))
+        if better:
+            self.best_score = score
+            if self.dist.is_main:
+                save_checkpoint(self.run_dir / BEST, self.model, step=self.step, stage=cfg.stage, score=score,
+                                train_config=cfg.to_dict(), elapsed=self.elapsed, validation=result)
+            self.dist.barrier()
         return result
 
     # -------------------------------------------------------------------- the run
@@ -387,6 +405,8 @@ class Trainer:
         window: list[dict] = []
         t_window = time.monotonic()
         status = "done"
+        if cfg.validate_every and cfg.val_scenes > 0 and cfg.init and self.step == 0 and cfg.max_steps > 0:
+            self.validate()  # the starting point, for best.pt to beat
         if self.step < cfg.max_steps:
             stream = self.stream.iterate(self.step)
             while self.step < cfg.max_steps:

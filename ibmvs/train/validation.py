@@ -81,6 +81,12 @@ def validate(model: IBMVS, scenes: list[ValidationScene], iterations: int, amp: 
     return result
 
 
+def validation_score(result: dict) -> float:
+    """The number that ranks checkpoints: the mean over the kinds of the share under 1 % (the aims' measure)."""
+    shares = [m["under_1"] for kind, m in result.items() if kind != "all"]
+    return sum(shares) / len(shares) if shares else float("nan")
+
+
 def format_validation(result: dict) -> str:
     """One line: ``object: <1% 81.2 <2% ... abs-rel 0.0123 | room: ...``."""
     parts = []

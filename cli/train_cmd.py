@@ -2,7 +2,8 @@
 
 ``ibmvs train --stage 1|2|3 --data synthetic|PATH --out RUN_DIR [--init CKPT] [--resume] ...``
 writes ``RUN_DIR/config.json``, ``metrics.jsonl``, ``last.pt`` and, when the stage's steps are
-done, ``final.pt`` (see :mod:`ibmvs.train.loop`). With ``--resume`` the settings saved in
+done, ``final.pt``; with ``--val-every``, ``best.pt`` (the best-validated weights; see
+:mod:`ibmvs.train.loop`). With ``--resume`` the settings saved in
 ``RUN_DIR/config.json`` are used, and only the options given on the command line change them
 (budget options such as ``--steps`` or ``--max-minutes`` may; stream settings may not).
 """

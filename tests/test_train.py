@@ -445,8 +445,8 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path):
 
 
 def _scripted_validation(monkeypatch, scores):
-    """Replace the validation by one that returns ``scores`` in turn (object and room alike) and
-    keeps a copy of the weights it saw; returns the list of those copies."""
+    """Replace the validation by one that returns the objects' share under 1 % from ``scores`` in turn
+    (the rooms' is half of it) and keeps a copy of the weights it saw; returns the list of those copies."""
     import ibmvs.train.loop as loop
     seen, it = [], iter(scores)
 
@@ -466,8 +466,9 @@ def test_best_checkpoint_keeps_the_best_validated_weights_across_a_resume(tmp_pa
     t1 = Trainer(_trainer_cfg(stage=1, max_steps=1), tmp_path / "s1", progress=False, log=lambda m: None, dataset=data)
     t1.run()
     init = str(tmp_path / "s1" / "final.pt")
-    # validations at steps 0 (the init), 1, 2 | resume | 3, 4 (the end); step 2 scores best until step 4
-    seen = _scripted_validation(monkeypatch, [0.3, 0.2, 0.6, 0.5, 0.8])
+    # validations at steps 0 (the init), 1, 2 | resume | 3, 4 (the end); step 2 scores best until step 4;
+    # the last score is for the fresh run at the end
+    seen = _scripted_validation(monkeypatch, [0.3, 0.2, 0.6, 0.5, 0.8, 0.9])
     cfg = _trainer_cfg(stage=2, init=init, validate_every=1, val_scenes=1)
     logs = []
     first = Trainer(cfg, tmp_path / "b", progress=False, log=logs.append, dataset=data)
@@ -489,9 +490,10 @@ def test_best_checkpoint_keeps_the_best_validated_weights_across_a_resume(tmp_pa
     final = load_model(tmp_path / "b" / "final.pt").state_dict()
     for k, v in load_model(tmp_path / "b" / "best.pt").state_dict().items():
         assert torch.equal(v, final[k]), k
-    # a fresh run in the same folder does not inherit the old best.pt; without validation it writes none
-    Trainer(_trainer_cfg(stage=2, init=init), tmp_path / "b", progress=False, log=lambda m: None, dataset=data).run()
-    assert not (tmp_path / "b" / "best.pt").exists()
+    # a fresh run in the same folder does not inherit the old best.pt; validated only at the end, it writes none
+    Trainer(_trainer_cfg(stage=2, init=init, val_scenes=1), tmp_path / "b", progress=False, log=lambda m: None,
+            dataset=data).run()
+    assert not (tmp_path / "b" / "best.pt").exists() and len(seen) == 6
 
 
 def test_stage1_and_2_leave_wnet_untouched_and_stage3_trains_it(tmp_path):

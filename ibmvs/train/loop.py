@@ -376,7 +376,7 @@ class Trainer:
         self.last_validation = result
         self._metrics({"type": "val", "step": self.step, "stage": cfg.stage, **result})
         score = validation_score(result)
-        better = score > self.best_score
+        better = score > self.best_score and cfg.validate_every > 0  # (validated at the end only: final.pt is it)
         self.log(f"validation at step {self.step}: {format_validation(result)}" + (" (best so far)" if better else ""))
         if better:
             self.best_score = score

@@ -20,6 +20,7 @@ from pathlib import Path
 import click
 import torch
 
+from ibmvs import ops
 from ibmvs.data.datasets import synthetic_sample
 from ibmvs.geometry import inverse_depth_range
 
@@ -31,13 +32,14 @@ def oracle_depth(gt: torch.Tensor, depth_min: float, depth_max: float, iteration
     """``1 / H^T`` of the update with every decision right, ``gt [H, W]`` (0 = invalid), float64."""
     d_min_inv, _, R = inverse_depth_range(torch.tensor(depth_min, dtype=torch.float64),
                                           torch.tensor(depth_max, dtype=torch.float64))
-    gt_inv = torch.where(gt > 0, 1.0 / gt.clamp_min(1e-12), torch.zeros_like(gt))
-    H = torch.full_like(gt, float(d_min_inv + R))  # the middle: (D_min + D_max) / 2
+    gt_inv = torch.where(gt > 0, 1.0 / gt.clamp_min(1e-12), torch.zeros_like(gt))[None, None]
+    H = torch.full_like(gt_inv, float(d_min_inv + R))  # H^0, the middle: (D_min + D_max) / 2
     for t in range(iterations):
-        step = R / 2 ** (t + 1)  # negative
         B = (gt_inv > H).to(gt.dtype)  # towards D_min (larger inverse depth) = "nearer"
-        H = H - step * (2 * B - 1)
-    return 1.0 / H
+        # the network's update (Eq. 2; one source, so Eq. 3's fusion is the identity), ΔR^t = R / 2^(t+1)
+        H, _ = ops.hypothesis_update(H, B, None, (R / 2 ** (t + 1)).view(1), "mean", per_source=False,
+                                     backend="torch")
+    return 1.0 / H[0, 0]
 
 
 @click.command()

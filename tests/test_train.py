@@ -478,7 +478,8 @@ def test_best_checkpoint_keeps_the_best_validated_weights_across_a_resume(tmp_pa
     assert best["validation"]["object"]["under_1"] == 0.6
     for k, v in load_model(tmp_path / "b" / "best.pt").state_dict().items():
         assert torch.equal(v, seen[2][k]), k
-    assert any(not torch.equal(seen[0][k], seen[2][k]) for k in seen[0])  # the step-0 validation saw the init
+    for k, v in load_model(init).state_dict().items():  # the step-0 validation saw the init
+        assert torch.equal(v, seen[0][k]), k
     assert sum("(best so far)" in m for m in logs) == 2  # steps 0 and 2
     second = Trainer(cfg, tmp_path / "b", resume=True, progress=False, log=lambda m: None, dataset=data)
     assert second.best_score == pytest.approx(0.45)

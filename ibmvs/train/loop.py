@@ -353,12 +353,13 @@ class Trainer:
         self.dist.barrier()
         return path
 
-    def save_final(self) -> Path:
-        """``run_dir/final.pt``: the weights with how they were trained (no optimizer state; rank 0)."""
-        path = self.run_dir / FINAL
+    def save_weights(self, name: str = FINAL, **extra) -> Path:
+        """``run_dir/name`` (``final.pt``, ``best.pt``): the weights with how they were trained (no optimizer
+        state; rank 0; every rank waits for it)."""
+        path = self.run_dir / name
         if self.dist.is_main:
             save_checkpoint(path, self.model, step=self.step, stage=self.cfg.stage, train_config=self.cfg.to_dict(),
-                            elapsed=self.elapsed, validation=self.last_validation)
+                            elapsed=self.elapsed, validation=self.last_validation, **extra)
         self.dist.barrier()
         return path
 
@@ -376,15 +377,16 @@ class Trainer:
         self.last_validation = result
         self._metrics({"type": "val", "step": self.step, "stage": cfg.stage, **result})
         score = validation_score(result)
-        better = score > self.best_score and cfg.validate_every > 0  # (validated at the end only: final.pt is it)
+        better = score > self.best_score and self._validates_during_run  # (at the end only: final.pt is it)
         self.log(f"validation at step {self.step}: {format_validation(result)}" + (" (best so far)" if better else ""))
         if better:
             self.best_score = score
-            if self.dist.is_main:
-                save_checkpoint(self.run_dir / BEST, self.model, step=self.step, stage=cfg.stage, score=score,
-                                train_config=cfg.to_dict(), elapsed=self.elapsed, validation=result)
-            self.dist.barrier()
+            self.save_weights(BEST, score=score)
         return result
+
+    @property
+    def _validates_during_run(self) -> bool:
+        return self.cfg.validate_every > 0 and self.cfg.val_scenes > 0
 
     # -------------------------------------------------------------------- the run
     def run(self, stop_at: int | None = None) -> dict:
@@ -405,7 +407,7 @@ class Trainer:
         window: list[dict] = []
         t_window = time.monotonic()
         status = "done"
-        if cfg.validate_every and cfg.val_scenes > 0 and cfg.init and self.step == 0 and cfg.max_steps > 0:
+        if self._validates_during_run and cfg.init and self.step == 0 and cfg.max_steps > 0:
             self.validate()  # the starting point, for best.pt to beat
         if self.step < cfg.max_steps:
             stream = self.stream.iterate(self.step)
@@ -426,7 +428,7 @@ class Trainer:
                     window, t_window = [], time.monotonic()
                 if progress is not None:
                     progress.update(self.step, f"loss {rec['loss']:.4f}", force=self.step == cfg.max_steps)
-                if cfg.validate_every and self.step % cfg.validate_every == 0 and self.step < cfg.max_steps:
+                if self._validates_during_run and self.step % cfg.validate_every == 0 and self.step < cfg.max_steps:
                     self.validate()
                 if self.step % cfg.checkpoint_every == 0:
                     self.save()
@@ -439,7 +441,7 @@ class Trainer:
             if cfg.val_scenes > 0 and (self.last_validation is None or not (self.run_dir / FINAL).is_file()):
                 self.validate()
             self.save()
-            final = self.save_final()
+            final = self.save_weights()
             self.log(f"stage {cfg.stage} done at step {self.step}: {final}")
         else:
             self.save()

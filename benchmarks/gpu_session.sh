@@ -12,8 +12,9 @@
 #             seed, default 0: a continuation of shipped weights should take a new one, or it replays
 #             the scenes of the earlier runs; KINDS the scene mix, e.g. object:1,room:2 (default equal shares); S2_RESUME=1 continues stage 2 from /tmp/run/s2/last.pt of
 #             an earlier call on the same warm machine, with its Adam state, step and settings)
-#             VAL_SCENES (default 6) held-out scenes per kind validated every VAL_EVERY (default 150) steps and at
-#             the start of a run from a checkpoint; the best-scoring weights of each stage are exported too
+#             VAL_SCENES (default 6) held-out scenes per kind validated every VAL_EVERY (default 300) steps and at
+#             the start of a run from a checkpoint, with VAL_SOURCES (default 4) source views, as inference runs
+#             (stages 1-2 train with one); the best-scoring weights of each stage are exported too
 #             (weights_s2_best_fp16.pt, weights_best_fp16.pt; VAL_SCENES=0 turns this off)
 #   checks    in the background while training: JIT build of the CUDA ops, the GPU tests
 #             (pytest -m gpu), the one-rank NCCL torchrun check (benchmarks/nccl_check.sh; NCCL_CHECK=0 skips)
@@ -61,7 +62,8 @@ fi
 if has train; then
   RUN=/tmp/run
   COMMON="--data synthetic --device cuda --size ${TRAIN_SIZE:-320x256} --steps 100000 --lr-schedule constant \
-          --grad-clip 1.0 --val-scenes ${VAL_SCENES:-6} --val-every ${VAL_EVERY:-150} --ckpt-every 100 --no-progress --log-every 20 --warmup ${WARMUP:-50} --seed ${SEED:-0} ${KINDS:+--kinds $KINDS}"
+          --grad-clip 1.0 --val-scenes ${VAL_SCENES:-6} --val-sources ${VAL_SOURCES:-4} --val-every ${VAL_EVERY:-300} --ckpt-every 100 --no-progress \
+          --log-every 20 --warmup ${WARMUP:-50} --seed ${SEED:-0} ${KINDS:+--kinds $KINDS}"
   S1=${S1_MIN:-2.5}; S2=${S2_MIN:-2.2}; S3=${S3_MIN:-1.6}
   R1="--scene-reuse ${S1_REUSE:-${REUSE:-1}}"; R2="--scene-reuse ${S2_REUSE:-${REUSE:-1}}"; R3="--scene-reuse ${S3_REUSE:-${REUSE:-1}}"
   H1="--hypotheses ${S1_HYP:-constant}"; B1="--batch ${S1_BATCH:-4}"; B2="--batch ${S2_BATCH:-4}"; B3="--batch ${S3_BATCH:-2}"

@@ -34,7 +34,8 @@ def _size(text: str) -> tuple[int, int]:
 _FIELDS = {
     "data": "data", "init": "init", "steps": "max_steps", "max_minutes": "max_minutes", "batch": "batch_size",
     "device": "device", "val_every": "validate_every", "ckpt_every": "checkpoint_every", "val_scenes": "val_scenes",
-    "lr": "lr", "sources": "num_sources", "iterations": "iterations", "seed": "seed", "grad_clip": "grad_clip",
+    "val_sources": "val_sources", "lr": "lr", "sources": "num_sources", "iterations": "iterations", "seed": "seed",
+    "grad_clip": "grad_clip",
     "amp": "amp", "log_every": "log_every", "workers": "num_workers", "lr_schedule": "lr_schedule",
     "warmup": "warmup_steps", "scene_reuse": "scene_reuse", "hypotheses": "stage1_hypothesis",
 }
@@ -106,6 +107,8 @@ def resolve_config(ctx: click.Context, params: dict) -> TrainConfig:
 @click.option("--val-every", type=click.IntRange(min=0), default=None, help="Validate every K steps (0: at the end only).")
 @click.option("--ckpt-every", type=click.IntRange(min=1), default=None, help="Write last.pt every K steps.")
 @click.option("--val-scenes", type=click.IntRange(min=0), default=None, help="Held-out synthetic scenes per kind.")
+@click.option("--val-sources", type=click.IntRange(min=1), default=None,
+              help="Source views S of the validation (default: --sources; 4 validates as inference runs).")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), default=None, help="Learning rate (paper: 1e-4, 1e-4, 1e-5).")
 @click.option("--lr-schedule", type=click.Choice(["constant", "cosine"]), default=None, help="Learning-rate schedule.")
 @click.option("--warmup", type=click.IntRange(min=0), default=None,

@@ -497,6 +497,19 @@ def test_best_checkpoint_keeps_the_best_validated_weights_across_a_resume(tmp_pa
     assert not (tmp_path / "b" / "best.pt").exists() and len(seen) == 6
 
 
+def test_validation_uses_val_sources_views(tmp_path):
+    """Stage 2 trains with one source; ``val_sources`` validates with more (as inference runs)."""
+    data = ListDataset([tiny_sample(1)])
+    for val_sources, expected in ((None, 1), (2, 2)):
+        tr = Trainer(_trainer_cfg(stage=2, max_steps=1, val_scenes=1, val_sources=val_sources), tmp_path / str(expected),
+                     progress=False, log=lambda m: None, dataset=data)
+        result = tr.run()["validation"]
+        assert {"object", "room"} <= set(result)
+        assert [sc.sample["src_images"].shape[0] for sc in tr._val_scenes] == [expected, expected]
+    with pytest.raises(InputError, match="val_sources"):
+        TrainConfig.for_stage(2, val_sources=0)
+
+
 def test_stage1_and_2_leave_wnet_untouched_and_stage3_trains_it(tmp_path):
     data = ListDataset([tiny_sample(2, seed=k) for k in range(2)])
     for stage in (1, 3):

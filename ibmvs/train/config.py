@@ -138,6 +138,10 @@ class TrainConfig:
     val_iterations: int | None = None
     """Iterations ``T`` of the validation inference (default: ``iterations``)."""
 
+    val_sources: int | None = None
+    """Source views ``S`` of the validation scenes (default: ``num_sources``). Stage 2 trains with one
+    source; validating with 4 measures the weights as inference uses them (W-Net or mean fusion)."""
+
     seed: int = 0
     """Seed of the network initialisation and of the training data stream (different seeds give
     disjoint synthetic training scenes)."""
@@ -208,8 +212,10 @@ class TrainConfig:
                 bad(name, f"must be >= 1, got {getattr(self, name)}")
         if self.src_pool < self.num_sources:
             bad("src_pool", f"must be >= num_sources ({self.num_sources}), got {self.src_pool}")
-        if self.val_iterations is not None and self.val_iterations < 1:
-            bad("val_iterations", f"must be >= 1, got {self.val_iterations}")
+        for name in ("val_iterations", "val_sources"):
+            v = getattr(self, name)
+            if v is not None and v < 1:
+                bad(name, f"must be >= 1, got {v}")
         for name in ("validate_every", "val_scenes", "num_workers", "seed", "warmup_steps"):
             if int(getattr(self, name)) < 0:
                 bad(name, f"must be >= 0, got {getattr(self, name)}")

@@ -372,7 +372,8 @@ class Trainer:
         cfg = self.cfg
         if self._val_scenes is None:
             w, h = cfg.val_size
-            self._val_scenes = validation_scenes(cfg.kinds, cfg.val_scenes, cfg.num_sources, w, h, self.device)
+            self._val_scenes = validation_scenes(cfg.kinds, cfg.val_scenes, cfg.val_sources or cfg.num_sources, w, h,
+                                                 self.device)
         result = validate(self.model, self._val_scenes, cfg.val_iterations or cfg.iterations, cfg.amp)
         self.last_validation = result
         self._metrics({"type": "val", "step": self.step, "stage": cfg.stage, **result})

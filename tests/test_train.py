@@ -483,6 +483,10 @@ def test_best_checkpoint_keeps_the_best_validated_weights_across_a_resume(tmp_pa
     assert sum("(best so far)" in m for m in logs) == 2  # steps 0 and 2
     second = Trainer(cfg, tmp_path / "b", resume=True, progress=False, log=lambda m: None, dataset=data)
     assert second.best_score == pytest.approx(0.45)
+    logs = []  # resumed with other validation settings, best.pt's score does not count
+    other = Trainer(_trainer_cfg(stage=2, init=init, validate_every=1, val_scenes=1, val_sources=2), tmp_path / "b",
+                    resume=True, progress=False, log=logs.append, dataset=data)
+    assert other.best_score == -math.inf and any("other validation settings" in m for m in logs)
     second.run(stop_at=3)  # step 3 scores 0.5 < 0.6: best.pt stays
     assert torch.load(tmp_path / "b" / "best.pt", weights_only=True)["step"] == 2
     Trainer(cfg, tmp_path / "b", resume=True, progress=False, log=lambda m: None, dataset=data).run()

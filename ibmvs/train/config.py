@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field, fields
+from typing import NamedTuple
 
 from ibmvs.errors import InputError
 from ibmvs.model.config import ModelConfig
@@ -33,6 +34,15 @@ STREAM_FIELDS = (
     "iterations", "level_weights", "stage1_hypothesis", "fusion", "prob_eps", "lr", "lr_schedule",
     "warmup_steps", "adam_betas", "grad_clip", "seed", "scene_reuse", "scene_pool",
 )
+
+
+class ValidationSetting(NamedTuple):
+    """Scenes per kind, source views ``S``, image size and iterations ``T`` of the held-out validation."""
+    scenes: int
+    sources: int
+    width: int
+    height: int
+    iterations: int
 
 
 @dataclass
@@ -247,9 +257,11 @@ class TrainConfig:
 
     # ------------------------------------------------------------------------------------
     @property
-    def val_size(self) -> tuple[int, int]:
-        """``(width, height)`` of the validation images."""
-        return (self.val_width or self.width, self.val_height or self.height)
+    def validation_setting(self) -> ValidationSetting:
+        """The validation as it runs (defaults resolved): what a validation score depends on besides the
+        weights and the kinds."""
+        return ValidationSetting(self.val_scenes, self.val_sources or self.num_sources, self.val_width or self.width,
+                                 self.val_height or self.height, self.val_iterations or self.iterations)
 
     def to_dict(self) -> dict:
         """Plain JSON-serialisable dict (tuples become lists)."""

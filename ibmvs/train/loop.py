@@ -24,7 +24,9 @@ object per line: ``{"type": "train", "step", "loss", "levels", "lr", "time", ...
 With validation during the run (``validate_every``), ``best.pt`` holds the weights that scored
 best so far (:func:`ibmvs.train.validation.validation_score`, the mean share under 1 %); a run
 initialised from a checkpoint (``init``) validates it first, so ``best.pt`` is never worse on
-the validation scenes than where the run started.
+the validation scenes than where the run started. A run resumed with other validation settings
+(:attr:`TrainConfig.validation_setting`) does not compare against ``best.pt``'s score: its next
+validation replaces it.
 """
 from __future__ import annotations
 
@@ -248,7 +250,11 @@ class Trainer:
         payload = read_checkpoint(last) if resume and last.is_file() else None
         best = self.run_dir / BEST
         if payload is not None and best.is_file():
-            self.best_score = float(read_checkpoint(best).get("score", -math.inf))
+            scored = read_checkpoint(best)
+            if TrainConfig.from_dict(scored["train_config"]).validation_setting == cfg.validation_setting:
+                self.best_score = float(scored.get("score", -math.inf))
+            else:  # its score is not comparable: the next validation replaces it
+                self.log(f"{best}: scored with other validation settings; the next validation replaces it")
         elif payload is None and best.is_file() and self.dist.is_main:
             best.unlink()  # an earlier run's; this one starts afresh
         if payload is not None:
@@ -370,11 +376,10 @@ class Trainer:
         Every rank validates (the same scenes and weights) so that none waits for rank 0; only
         rank 0 logs the result."""
         cfg = self.cfg
+        v = cfg.validation_setting
         if self._val_scenes is None:
-            w, h = cfg.val_size
-            self._val_scenes = validation_scenes(cfg.kinds, cfg.val_scenes, cfg.val_sources or cfg.num_sources, w, h,
-                                                 self.device)
-        result = validate(self.model, self._val_scenes, cfg.val_iterations or cfg.iterations, cfg.amp)
+            self._val_scenes = validation_scenes(cfg.kinds, v.scenes, v.sources, v.width, v.height, self.device)
+        result = validate(self.model, self._val_scenes, v.iterations, cfg.amp)
         self.last_validation = result
         self._metrics({"type": "val", "step": self.step, "stage": cfg.stage, **result})
         score = validation_score(result)

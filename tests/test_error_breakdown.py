@@ -1,0 +1,90 @@
+"""benchmarks/error_breakdown.py: visibility counts against a closed form, texture against float64."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from tests.benchmark_script import load_benchmark
+
+
+def _plane_rig(H=24, W=32, f=20.0, z=4.0, b=1.5):
+    """A fronto-parallel plane at depth ``z``; source 0 is the reference shifted by ``b`` along x
+    (``X_src = X_ref - (b, 0, 0)``), source 1 the same camera with a wrong depth map (occluder)."""
+    K = torch.tensor([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1]], dtype=torch.float64)
+    ref_depth = torch.full((H, W), z, dtype=torch.float64)
+    ref_depth[0, :3] = 0.0  # invalid GT
+    src_depths = torch.stack([torch.full((H, W), z, dtype=torch.float64), torch.full((H, W), 0.8 * z, dtype=torch.float64)])
+    R = torch.eye(3, dtype=torch.float64).expand(2, 3, 3)
+    t = torch.tensor([[-b, 0, 0], [-b, 0, 0]], dtype=torch.float64)
+    return ref_depth, src_depths, K, K.expand(2, 3, 3), R, t
+
+
+def test_visibility_of_a_shifted_plane_is_the_closed_form():
+    """Pixel centre u maps to u - f b / z in the source: seen by source 0 iff that lies in [0, W);
+    source 1 shows a nearer surface everywhere (occluded); invalid reference pixels count 0."""
+    eb = load_benchmark("error_breakdown")
+    ref_depth, src_depths, K, src_K, R, t = _plane_rig()
+    H, W = ref_depth.shape
+    seen = eb.source_visibility(ref_depth, src_depths, K, src_K, R, t)
+    assert not seen[1].any()  # the occluder
+    count = seen.sum(0)
+    u = torch.arange(W, dtype=torch.float64) + 0.5
+    expect = ((u - 20.0 * 1.5 / 4.0) >= 0).long().expand(H, W).clone()
+    expect[0, :3] = 0
+    assert torch.equal(count, expect)
+    assert 0 < int(expect.sum()) < H * W  # both outcomes occur
+    # within the tolerance the occluder counts as the same surface: 0.8 z agrees at tol 0.21, not at 0.19
+    assert torch.equal(eb.source_visibility(ref_depth, src_depths, K, src_K, R, t, tol=0.21).sum(0), 2 * expect)
+    assert torch.equal(eb.source_visibility(ref_depth, src_depths, K, src_K, R, t, tol=0.19).sum(0), expect)
+
+
+def test_local_texture_is_the_window_standard_deviation():
+    eb = load_benchmark("error_breakdown")
+    g = torch.Generator().manual_seed(5)
+    img = torch.rand(3, 11, 13, generator=g, dtype=torch.float64)
+    got = eb.local_texture(img, window=5).numpy()
+    grey = np.pad(img.mean(0).numpy(), 2, mode="edge")
+    want = np.array([[grey[i:i + 5, j:j + 5].std() for j in range(13)] for i in range(11)])
+    assert np.allclose(got, want, atol=1e-9)
+
+
+def test_class_shares_pool_by_pixel_counts():
+    eb = load_benchmark("error_breakdown")
+    labels = torch.tensor([[0, 0, 1, 1], [2, 2, 2, 0]])
+    rel = torch.tensor([[0.001, 0.03, 0.2, 0.004], [0.0, 0.009, 0.5, float("inf")]])
+    valid = torch.tensor([[True, True, True, True], [True, True, True, False]])
+    rows = eb.class_shares(labels, rel, valid, range(3))
+    assert [(r["pixels"], r["under_1"], r["under_5"]) for r in rows] == [(2, 1, 2), (2, 1, 1), (3, 2, 2)]
+    pooled = eb._pool([rows, rows])  # two identical scenes: the same shares, doubled counts
+    assert [p["pixels"] for p in pooled] == [4, 4, 6]
+    assert abs(sum(p["share_of_pixels"] for p in pooled) - 1) < 1e-12
+    assert [p["share_under_1"] for p in pooled] == [0.5, 0.5, 2 / 3]
+
+
+def test_fusion_loop_with_the_wnet_logits_is_the_network():
+    """run_with_fusion_logits(lambda full: full.weights_logit) retraces IBMVS.iterate: the same depth
+    as accuracy.py's run_network (a small untrained network, a tiny synthetic scene). Logits that
+    hide source 1 everywhere give the network run on source 0 alone (the sources' decisions are
+    independent; only Eq. 3 mixes them)."""
+    from ibmvs.data.datasets import synthetic_sample
+    from ibmvs.model import IBMVS
+
+    eb = load_benchmark("error_breakdown")
+    torch.manual_seed(0)
+    model = IBMVS().eval()
+    cpu = torch.device("cpu")
+    s = synthetic_sample("room", 11, 2, 64, 48)
+    want = torch.as_tensor(eb.run_network(model, s, (3,), cpu)[0][3])
+    got = eb.run_with_fusion_logits(model, s, lambda full: full.weights_logit, 3)
+    assert torch.allclose(got, want, rtol=1e-5, atol=0)
+
+    def hide_source_1(full):
+        logit = torch.zeros_like(full.masks)
+        logit[:, 1] = eb.ORACLE_HIDDEN_LOGIT
+        return logit
+
+    only_0 = {**s, **{k: s[k][:1] for k in ("src_images", "src_K", "rel_R", "rel_t")}}
+    alone = torch.as_tensor(eb.run_network(model, only_0, (3,), cpu)[0][3])
+    hidden = eb.run_with_fusion_logits(model, s, hide_source_1, 3)
+    assert torch.allclose(hidden, alone, rtol=1e-5, atol=0)
+    assert not torch.allclose(alone, want, rtol=1e-4, atol=0)  # source 1 does matter in the network

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
 
@@ -33,16 +34,14 @@ import click
 import torch
 import torch.nn.functional as F
 
-from ibmvs import ops
 from ibmvs.data.synthetic import sample_training_batch
 from ibmvs.errors import InputError
-from ibmvs.geometry import (backproject, inverse_3x3, inverse_depth_range, pixel_centers, project, to_grid_coords,
-                            transform)
+from ibmvs.geometry import backproject, inverse_3x3, pixel_centers, project, to_grid_coords, transform
 from ibmvs.io import atomic_write_text, strict_json
-from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, Features, LevelOutput, ViewCameras, load_model
+from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, LevelOutput, load_model
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from accuracy import AccuracyConfig, held_out_seeds, run_network, run_plane_sweep  # noqa: E402  (the benchmark's scenes and runs)
+from accuracy import AccuracyConfig, _pct, held_out_seeds, run_network, run_plane_sweep  # noqa: E402  (its scenes, runs, format)
 
 #: Bin edges of the 7x7 grey-level standard deviation (images in 0..1).
 TEXTURE_EDGES = (0.0, 0.01, 0.02, 0.04, 0.08, float("inf"))
@@ -78,22 +77,28 @@ def source_visibility(ref_depth: torch.Tensor, src_depths: torch.Tensor, ref_K: 
     return (inside & agree).reshape(S, H, W) & (ref_depth > 0)
 
 
-def run_with_fusion_logits(model: IBMVS, s: dict, logits: Callable[[LevelOutput], torch.Tensor],
-                           iterations: int) -> torch.Tensor:
-    """The T iterations of :meth:`IBMVS.iterate` with Eq. 3's weights ``W_s = exp(-w_s)`` taken
-    from ``logits(full)`` (``[1, S, H, W]``) instead of the W-Net: ``lambda full: full.weights_logit``
-    is the network itself. ``s``: one sample (:data:`~ibmvs.data.datasets.SAMPLE_KEYS`) whose image
-    size is a multiple of the network's stride. Returns the depth ``[H, W]``."""
-    cams = ViewCameras(s["ref_K"][None], s["src_K"][None], s["rel_R"][None], s["rel_t"][None])
-    with torch.no_grad():
-        feats = model.encode(torch.cat([s["ref_image"][None], s["src_images"]], 0))
-        ctx = model.prepare(Features([x[:1] for x in feats.levels]), Features([x[1:] for x in feats.levels]), cams)
-        D_min, D_max, R = inverse_depth_range(s["depth_min"].float().reshape(1), s["depth_max"].float().reshape(1))
-        H = ((D_max + D_min) / 2).view(1, 1, 1, 1).expand(1, 1, *ctx.size).contiguous()  # H^0
-        for t in range(iterations):
-            full = model.decide(ctx, H)[-1]
-            H, _ = ops.hypothesis_update(H, full.masks, logits(full), R / 2 ** (t + 1), "wnet", per_source=False)
-    return 1.0 / H[0, 0]
+@contextmanager
+def fusion_logits_replaced(model: IBMVS, logits: Callable[[LevelOutput], torch.Tensor]):
+    """Within the block, the full-resolution level of ``model.decide`` carries ``logits(full)``
+    (``[B, S, H, W]``, H and W as padded by :func:`~ibmvs.model.estimate_depth`) instead of the
+    W-Net's ``w_s``, so Eq. 3 of the unchanged loop (:meth:`IBMVS.iterate`, run eagerly) fuses
+    with ``W_s = exp(-logits)``. Needs W-Net fusion (with ``mean`` the weights are ignored)."""
+    if model.cfg.fusion != "wnet":
+        raise InputError(f"fusion weights can only be replaced with W-Net fusion, not {model.cfg.fusion!r}")
+    decide = model.decide
+
+    def replaced(ctx, inv_depth, weights=True):
+        levels = decide(ctx, inv_depth, weights)
+        levels[-1] = LevelOutput(levels[-1].masks, logits(levels[-1]))
+        return levels
+
+    graphs, model.cuda_graphs = model.cuda_graphs, False  # a replayed CUDA graph would not call decide
+    model.decide = replaced  # an instance attribute shadows the method until deleted
+    try:
+        yield model
+    finally:
+        del model.decide
+        model.cuda_graphs = graphs
 
 
 def local_texture(image: torch.Tensor, window: int = 7) -> torch.Tensor:
@@ -131,8 +136,10 @@ def _pool(rows: list[list[dict]]) -> list[dict]:
     return pooled
 
 
-def _pct(x) -> str:
-    return "n/a" if x is None else f"{100 * x:.1f}"
+def render_scene(kind: str, seed: int, cfg: AccuracyConfig) -> dict:
+    """accuracy.py's scene ``seed`` (:func:`~ibmvs.data.datasets.synthetic_sample`, the same
+    generator) with the sources' GT depths ``src_depths [S, H, W]`` kept, float32 on the CPU."""
+    return sample_training_batch(kind, cfg.num_src, cfg.width, cfg.height, torch.Generator().manual_seed(int(seed)))
 
 
 def breakdown(model, kind: str, seeds: list[int], cfg: AccuracyConfig, iterations: int, device: torch.device,
@@ -143,8 +150,7 @@ def breakdown(model, kind: str, seeds: list[int], cfg: AccuracyConfig, iteration
     rows: dict[str, dict[str, list]] = {}
     for seed in seeds:
         t0 = time.perf_counter()
-        s = sample_training_batch(kind, cfg.num_src, cfg.width, cfg.height, torch.Generator().manual_seed(int(seed)))
-        s = {k: v.float() for k, v in s.items()}
+        s = render_scene(kind, seed, cfg)
         gt = s["ref_depth"]
         valid = gt > 0
         seen = source_visibility(gt, s["src_depths"], s["ref_K"], s["src_K"], s["rel_R"], s["rel_t"])
@@ -156,8 +162,9 @@ def breakdown(model, kind: str, seeds: list[int], cfg: AccuracyConfig, iteration
             preds["plane sweep"] = run_plane_sweep(inputs, cfg, device)[0]
         if oracle_fusion:
             hidden = torch.where(seen, 0.0, ORACLE_HIDDEN_LOGIT).to(device)[None]  # all hidden: equal weights
-            preds[f"ibmvs T={iterations}, GT-visibility fusion"] = run_with_fusion_logits(
-                model, inputs, lambda full: hidden.to(full.masks.dtype), iterations).cpu()
+            with fusion_logits_replaced(model, lambda full: hidden.to(full.masks.dtype)):
+                preds[f"ibmvs T={iterations}, GT-visibility fusion"] = run_network(model, inputs, (iterations,),
+                                                                                 device)[0][iterations]
         line = []
         for method, pred in preds.items():
             rel = (torch.as_tensor(pred) - gt).abs() / gt.clamp_min(1e-12)

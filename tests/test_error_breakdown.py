@@ -61,30 +61,44 @@ def test_class_shares_pool_by_pixel_counts():
     assert [p["share_under_1"] for p in pooled] == [0.5, 0.5, 2 / 3]
 
 
-def test_fusion_loop_with_the_wnet_logits_is_the_network():
-    """run_with_fusion_logits(lambda full: full.weights_logit) retraces IBMVS.iterate: the same depth
-    as accuracy.py's run_network (a small untrained network, a tiny synthetic scene). Logits that
-    hide source 1 everywhere give the network run on source 0 alone (the sources' decisions are
-    independent; only Eq. 3 mixes them)."""
-    from ibmvs.data.datasets import synthetic_sample
+def test_replaced_fusion_logits_hiding_a_source_give_the_network_without_it():
+    """Logits that hide source 1 everywhere give the network run on source 0 alone (the sources'
+    decisions are independent; only Eq. 3 mixes them), on a small untrained network and a tiny
+    synthetic scene; after the block the network is itself again."""
     from ibmvs.model import IBMVS
 
     eb = load_benchmark("error_breakdown")
     torch.manual_seed(0)
     model = IBMVS().eval()
     cpu = torch.device("cpu")
-    s = synthetic_sample("room", 11, 2, 64, 48)
-    want = torch.as_tensor(eb.run_network(model, s, (3,), cpu)[0][3])
-    got = eb.run_with_fusion_logits(model, s, lambda full: full.weights_logit, 3)
-    assert torch.allclose(got, want, rtol=1e-5, atol=0)
+    s = eb.render_scene("room", 11, eb.AccuracyConfig(num_src=2, width=64, height=48))
+
+    def depth(sample):
+        return torch.as_tensor(eb.run_network(model, sample, (3,), cpu)[0][3])
 
     def hide_source_1(full):
         logit = torch.zeros_like(full.masks)
         logit[:, 1] = eb.ORACLE_HIDDEN_LOGIT
         return logit
 
-    only_0 = {**s, **{k: s[k][:1] for k in ("src_images", "src_K", "rel_R", "rel_t")}}
-    alone = torch.as_tensor(eb.run_network(model, only_0, (3,), cpu)[0][3])
-    hidden = eb.run_with_fusion_logits(model, s, hide_source_1, 3)
+    both = depth(s)
+    alone = depth({**s, **{k: s[k][:1] for k in ("src_images", "src_K", "rel_R", "rel_t")}})
+    with eb.fusion_logits_replaced(model, hide_source_1):
+        hidden = depth(s)
     assert torch.allclose(hidden, alone, rtol=1e-5, atol=0)
-    assert not torch.allclose(alone, want, rtol=1e-4, atol=0)  # source 1 does matter in the network
+    assert not torch.allclose(alone, both, rtol=1e-4, atol=0)  # source 1 does matter in the network
+    assert torch.equal(depth(s), both) and "decide" not in vars(model)
+
+
+def test_rendered_scene_is_the_accuracy_benchmarks_scene():
+    """error_breakdown renders the scene itself (to keep the sources' GT depths); it must be the
+    scene accuracy.py measures (synthetic_sample), tensor for tensor."""
+    from ibmvs.data.datasets import SAMPLE_KEYS, synthetic_sample
+
+    eb = load_benchmark("error_breakdown")
+    cfg = eb.AccuracyConfig(num_src=2, width=64, height=48)
+    mine = eb.render_scene("object", 900_000, cfg)
+    theirs = synthetic_sample("object", 900_000, cfg.num_src, cfg.width, cfg.height)
+    assert mine["src_depths"].shape == (2, 48, 64)
+    for k in SAMPLE_KEYS:
+        assert mine[k].dtype == torch.float32 and torch.equal(mine[k], theirs[k]), k

@@ -491,3 +491,49 @@ def test_checkpoint_rejects_garbage(tmp_path):
         load_model(bad)
     with pytest.raises(InputError, match="not found"):
         load_model(tmp_path / "missing.pt")
+
+
+def test_average_checkpoints_is_the_float64_mean(tmp_path):
+    from ibmvs.errors import InputError
+    from ibmvs.model import average_checkpoints
+
+    cfg = ModelConfig(features=(8, 4, 2), fpn_base_channels=4, fusion="wnet")
+    models = []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        models.append(IBMVS(cfg))
+        save_checkpoint(tmp_path / f"m{seed}.pt", models[-1])
+    avg = average_checkpoints([tmp_path / f"m{s}.pt" for s in range(3)])
+    assert avg["config"] == cfg.to_dict() and len(avg["averaged_from"]) == 3
+    states = [m.state_dict() for m in models]
+    for k, v in avg["state_dict"].items():
+        want = sum(s[k].double() for s in states) / 3 if v.is_floating_point() else states[0][k]
+        assert v.dtype == states[0][k].dtype
+        torch.testing.assert_close(v.double(), want.double(), rtol=1e-6, atol=1e-7, msg=k)
+    loaded = IBMVS(cfg)
+    loaded.load_state_dict(avg["state_dict"])  # a loadable network
+
+    save_checkpoint(tmp_path / "other.pt", IBMVS(ModelConfig(features=(8, 4, 2), fpn_base_channels=4, fusion="mean")))
+    with pytest.raises(InputError, match="not the same network"):
+        average_checkpoints([tmp_path / "m0.pt", tmp_path / "other.pt"])
+    with pytest.raises(InputError, match="not found"):
+        average_checkpoints([tmp_path / "m0.pt", tmp_path / "missing.pt"])
+
+
+def test_average_weights_script_writes_a_loadable_mean_and_fails_in_one_line(tmp_path):
+    from click.testing import CliRunner
+
+    from tests.benchmark_script import load_benchmark
+
+    script = load_benchmark("average_weights")
+    cfg = ModelConfig(features=(8, 4, 2), fpn_base_channels=4)
+    for seed in range(2):
+        torch.manual_seed(seed)
+        save_checkpoint(tmp_path / f"m{seed}.pt", IBMVS(cfg))
+    res = CliRunner().invoke(script.main, [str(tmp_path / "avg.pt"), str(tmp_path / "m0.pt"), str(tmp_path / "m1.pt")])
+    assert res.exit_code == 0, res.output
+    a, b, got = (load_model(tmp_path / n).state_dict() for n in ("m0.pt", "m1.pt", "avg.pt"))
+    for k in got:
+        torch.testing.assert_close(got[k], (a[k] + b[k]) / 2, msg=k)
+    res = CliRunner().invoke(script.main, [str(tmp_path / "bad.pt"), str(tmp_path / "m0.pt"), str(tmp_path / "nope.pt")])
+    assert res.exit_code == 2 and "nope.pt: checkpoint not found" in res.output and not (tmp_path / "bad.pt").exists()

@@ -45,6 +45,36 @@ def read_checkpoint(path) -> dict:
     return payload
 
 
+def average_checkpoints(paths) -> dict:
+    """Checkpoint whose floating-point weights are the element-wise mean of those of ``paths``.
+
+    Averaging the weights of one run's checkpoints a few hundred steps apart is a cheap guard
+    against the step-to-step noise of a constant-lr run. The checkpoints must share the network
+    config and state-dict keys (one run, or runs from the same weights); non-float entries must
+    be equal. The mean is taken in float64 and stored in the first checkpoint's dtypes. Returns
+    ``{format, version, config, state_dict, averaged_from}``.
+    """
+    paths = [Path(p) for p in paths]
+    if not paths:
+        raise InputError("average_checkpoints: no checkpoints given")
+    first = read_checkpoint(paths[0])
+    sums = {k: v.double() if v.is_floating_point() else v for k, v in first["state_dict"].items()}
+    for path in paths[1:]:
+        other = read_checkpoint(path)
+        if other["config"] != first["config"] or other["state_dict"].keys() != sums.keys():
+            raise InputError(f"{path}: not the same network as {paths[0]} (config or weights differ in layout)")
+        for k, v in other["state_dict"].items():
+            if v.shape != sums[k].shape:
+                raise InputError(f"{path}: {k} has shape {tuple(v.shape)}, {paths[0]} {tuple(sums[k].shape)}")
+            if v.is_floating_point():
+                sums[k] += v.double()
+            elif not torch.equal(v, sums[k]):
+                raise InputError(f"{path}: non-float entry {k} differs from {paths[0]}'s")
+    state = {k: (v / len(paths)).to(first["state_dict"][k].dtype) if v.is_floating_point() else v for k, v in sums.items()}
+    return {"format": FORMAT, "version": VERSION, "config": first["config"], "state_dict": state,
+            "averaged_from": [str(p) for p in paths]}
+
+
 def load_model(path=None, device="cpu") -> IBMVS:
     """The network of a checkpoint (the shipped default weights when ``path`` is None), in eval mode."""
     payload = read_checkpoint(DEFAULT_WEIGHTS if path is None else path)

@@ -9,15 +9,12 @@ validations, their mean less (benchmarks/README.md has the figures). See
 """
 from __future__ import annotations
 
-import os
 import sys
-from pathlib import Path
 
 import click
-import torch
 
 from ibmvs.errors import InputError
-from ibmvs.model import average_checkpoints
+from ibmvs.model import average_checkpoints, write_checkpoint
 
 
 @click.command()
@@ -31,11 +28,7 @@ def main(out, checkpoints):
     except InputError as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(2)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, out)
+    write_checkpoint(out, payload)
     click.echo(f"{out}: mean of {len(checkpoints)} checkpoints")
 
 

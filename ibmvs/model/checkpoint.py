@@ -1,12 +1,12 @@
 """Checkpoints: a versioned dict of the model config and state dict, loaded without pickled code."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import torch
 
 from ibmvs.errors import InputError
+from ibmvs.io.atomic import atomic_open
 from ibmvs.model.config import ModelConfig
 from ibmvs.model.network import IBMVS
 
@@ -16,17 +16,21 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parent.parent / "weights" / "ibmvs_de
 
 
 def save_checkpoint(path, model: IBMVS, **extra) -> None:
-    """Write ``{format, version, config, state_dict, **extra}`` atomically (temp file + rename).
+    """Write ``{format, version, config, state_dict, **extra}`` atomically (:func:`write_checkpoint`).
 
     ``extra`` values must be plain data (numbers, strings, lists, dicts, tensors).
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"format": FORMAT, "version": VERSION, "config": model.cfg.to_dict(),
                "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}, **extra}
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    write_checkpoint(path, payload)
+
+
+def write_checkpoint(path, payload: dict) -> None:
+    """Write a checkpoint dict atomically (:func:`ibmvs.io.atomic.atomic_open`): never half a file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(path, "wb") as f:
+        torch.save(payload, f)
 
 
 def read_checkpoint(path) -> dict:

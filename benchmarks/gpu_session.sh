@@ -16,6 +16,8 @@
 #             the start of a run from a checkpoint, with VAL_SOURCES (default 4) source views, as inference runs
 #             (stages 1-2 train with one); the best-scoring weights of each stage are exported too
 #             (weights_s2_best_fp16.pt, weights_best_fp16.pt; VAL_SCENES=0 turns this off)
+#             STEPS (default 100000) each stage's max_steps, LR_SCHEDULE constant (default) or cosine (decays to
+#             1 % of the lr at STEPS), S2_LR stage 2's lr (default 1e-4)
 #   checks    in the background while training: JIT build of the CUDA ops, the GPU tests
 #             (pytest -m gpu), the one-rank NCCL torchrun check (benchmarks/nccl_check.sh; NCCL_CHECK=0 skips)
 #   accuracy  benchmarks/accuracy.py with the weights just trained
@@ -61,7 +63,7 @@ fi
 
 if has train; then
   RUN=/tmp/run
-  COMMON="--data synthetic --device cuda --size ${TRAIN_SIZE:-320x256} --steps 100000 --lr-schedule constant \
+  COMMON="--data synthetic --device cuda --size ${TRAIN_SIZE:-320x256} --steps ${STEPS:-100000} --lr-schedule ${LR_SCHEDULE:-constant} \
           --grad-clip 1.0 --val-scenes ${VAL_SCENES:-6} --val-sources ${VAL_SOURCES:-4} --val-every ${VAL_EVERY:-300} --ckpt-every 100 --no-progress \
           --log-every 20 --warmup ${WARMUP:-50} --seed ${SEED:-0} ${KINDS:+--kinds $KINDS}"
   S1=${S1_MIN:-2.5}; S2=${S2_MIN:-2.2}; S3=${S3_MIN:-1.6}
@@ -88,7 +90,7 @@ if has train; then
         python3 -m ibmvs_cli train --stage 2 --out $RUN/s2 --resume --max-minutes $S2 --no-progress
       else
         stamp "train: stage 2"
-        python3 -m ibmvs_cli train --stage 2 --out $RUN/s2 $INIT2 --max-minutes $S2 $B2 $R2 --lr 1e-4 $COMMON
+        python3 -m ibmvs_cli train --stage 2 --out $RUN/s2 $INIT2 --max-minutes $S2 $B2 $R2 --lr ${S2_LR:-1e-4} $COMMON
       fi
       if [ "$S3" != 0 ]; then
         stamp "train: stage 3"

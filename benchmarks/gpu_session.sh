@@ -17,7 +17,9 @@
 #             (stages 1-2 train with one); the best-scoring weights of each stage are exported too
 #             (weights_s2_best_fp16.pt, weights_best_fp16.pt; VAL_SCENES=0 turns this off)
 #             STEPS (default 100000) each stage's max_steps, LR_SCHEDULE constant (default) or cosine (decays to
-#             1 % of the lr at STEPS), S2_LR stage 2's lr (default 1e-4)
+#             1 % of the lr at STEPS), S2_LR stage 2's lr (default 1e-4); S2_MIN=0 skips stage 2 (stage 3 starts from
+#             stage 1 or carry/init.pt); S3_LR stage 3's lr (default 2e-5), S3_WNET_ONLY=1 trains the W-Net alone
+#             in stage 3 (D-Net frozen: refits the fusion to a D-Net trained further)
 #   checks    in the background while training: JIT build of the CUDA ops, the GPU tests
 #             (pytest -m gpu), the one-rank NCCL torchrun check (benchmarks/nccl_check.sh; NCCL_CHECK=0 skips)
 #   accuracy  benchmarks/accuracy.py with the weights just trained
@@ -85,7 +87,10 @@ if has train; then
         python3 -m ibmvs_cli train --stage 1 --out $RUN/s1 --max-minutes $S1 $B1 $R1 $H1 --lr ${S1_LR:-2e-4} $INIT1 $COMMON
         INIT2="--init $RUN/s1/last.pt"
       fi
-      if [ "${S2_RESUME:-0}" = 1 ] && [ -f $RUN/s2/last.pt ]; then
+      INIT3="--init $RUN/s2/last.pt"
+      if [ "$S2" = 0 ]; then
+        INIT3=$INIT2
+      elif [ "${S2_RESUME:-0}" = 1 ] && [ -f $RUN/s2/last.pt ]; then
         stamp "train: stage 2 resumed from $RUN/s2/last.pt"
         python3 -m ibmvs_cli train --stage 2 --out $RUN/s2 --resume --max-minutes $S2 --no-progress
       else
@@ -93,8 +98,9 @@ if has train; then
         python3 -m ibmvs_cli train --stage 2 --out $RUN/s2 $INIT2 --max-minutes $S2 $B2 $R2 --lr ${S2_LR:-1e-4} $COMMON
       fi
       if [ "$S3" != 0 ]; then
-        stamp "train: stage 3"
-        python3 -m ibmvs_cli train --stage 3 --out $RUN/s3 --init $RUN/s2/last.pt --max-minutes $S3 $B3 $R3 --lr 2e-5 $COMMON
+        W3=""; [ "${S3_WNET_ONLY:-0}" = 1 ] && W3="--wnet-only"
+        stamp "train: stage 3 ${W3}"
+        python3 -m ibmvs_cli train --stage 3 --out $RUN/s3 $INIT3 --max-minutes $S3 $B3 $R3 --lr ${S3_LR:-2e-5} $W3 $COMMON
       fi
     fi; } > "$LOG/train.log" 2>&1
   stamp "train: done"

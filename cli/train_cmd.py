@@ -38,6 +38,7 @@ _FIELDS = {
     "grad_clip": "grad_clip",
     "amp": "amp", "log_every": "log_every", "workers": "num_workers", "lr_schedule": "lr_schedule",
     "warmup": "warmup_steps", "scene_reuse": "scene_reuse", "hypotheses": "stage1_hypothesis",
+    "wnet_only": "wnet_only",
 }
 
 
@@ -125,6 +126,8 @@ def resolve_config(ctx: click.Context, params: dict) -> TrainConfig:
               help="Synthetic data: samples per rendered scene (default 1: a new scene every sample).")
 @click.option("--hypotheses", type=click.Choice(STAGE1_HYPOTHESES), default=None,
               help="Stage 1 hypotheses (default constant, the paper's; near_gt/mixed: ours, see TrainConfig).")
+@click.option("--wnet-only/--joint", default=None,
+              help="Stage 3: train the W-Net alone, the D-Net frozen (refits the fusion to a D-Net trained further).")
 @click.option("--features", default=None, help="FPN feature channels F0,F1,F2 of a fresh network (default 32,16,8).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.pass_context

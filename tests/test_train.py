@@ -527,6 +527,42 @@ def test_stage1_and_2_leave_wnet_untouched_and_stage3_trains_it(tmp_path):
         assert w_changed == (stage == 3)
 
 
+def test_wnet_only_stage3_trains_the_wnet_alone(tmp_path, tiny_batches):
+    """``wnet_only``: the W-Net changes, every other weight stays bit-identical; the W-Net's
+    gradient is the one of joint stage 3 and no other parameter gets one."""
+    data = ListDataset([tiny_sample(2, seed=k) for k in range(2)])
+    cfg = _trainer_cfg(stage=3, max_steps=2, iterations=2, num_sources=2, wnet_only=True)
+    tr = Trainer(cfg, tmp_path / "w", progress=False, log=lambda m: None, dataset=data)
+    before = {k: v.clone() for k, v in tr.model.state_dict().items()}
+    tr.run()
+    after = tr.model.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and all(k.startswith("wnets.") for k in changed)
+    assert json.loads((tmp_path / "w" / "config.json").read_text())["wnet_only"] is True
+
+    # the W-Net's gradient is the joint stage 3's; nothing else gets one
+    torch.manual_seed(0)
+    model = IBMVS()
+    grads = {}
+    for wnet_only in (False, True):
+        cfg = TrainConfig.for_stage(3, iterations=2, num_sources=2, wnet_only=wnet_only)
+        params = trainable_parameters(model, 3, wnet_only=wnet_only)
+        model.zero_grad(set_to_none=True)
+        STAGE_LOSSES[3](model, tiny_batches[2], cfg, torch.Generator().manual_seed(1)).loss.backward()
+        grads[wnet_only] = {n: p.grad for n, p in model.named_parameters()}
+    assert {id(p) for p in params} == {id(p) for p in model.wnets.parameters()}
+    assert all((g is None) != n.startswith("wnets.") for n, g in grads[True].items())
+    assert any(grads[True][n].abs().sum() > 0 for n in grads[True] if n.startswith("wnets."))
+    for n, g in grads[True].items():
+        if g is not None:
+            torch.testing.assert_close(g, grads[False][n], rtol=1e-5, atol=0)
+    for stage in (1, 2):
+        with pytest.raises(InputError, match="wnet_only"):
+            TrainConfig.for_stage(stage, wnet_only=True)
+    with pytest.raises(InputError, match="wnet_only"):
+        TrainConfig.for_stage(3, wnet_only=True, fusion="mean")
+
+
 def test_init_loads_the_previous_stage(tmp_path):
     data = ListDataset([tiny_sample(1)])
     t1 = Trainer(_trainer_cfg(stage=1, max_steps=1), tmp_path / "s1", progress=False, log=lambda m: None, dataset=data)
@@ -611,3 +647,17 @@ def test_cli_train_kind_weights(tmp_path):
     for weights in ((1.0, math.inf), (1.0, math.nan), (1.0, -1.0), (0.0, 0.0)):  # refused before any scene is drawn
         with pytest.raises(InputError, match="kind_weights"):
             TrainConfig.for_stage(1, kind_weights=weights)
+
+
+def test_cli_train_wnet_only_flag(tmp_path):
+    from ibmvs_cli.main import cli
+
+    out = tmp_path / "run"
+    res = CliRunner().invoke(cli, ["train", "--stage", "3", "--wnet-only", "--out", str(out), "--steps", "1",
+                                   "--size", "48x32", "--device", "cpu", "--val-scenes", "0", "--no-progress",
+                                   "--features", "8,4,2", "--sources", "2", "--iterations", "2"])
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "config.json").read_text())["wnet_only"] is True
+    res = CliRunner().invoke(cli, ["train", "--stage", "2", "--wnet-only", "--out", str(tmp_path / "r2"),
+                                   "--device", "cpu", "--no-progress"])
+    assert res.exit_code != 0 and "wnet_only" in res.output

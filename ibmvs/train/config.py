@@ -32,7 +32,7 @@ STAGE1_HYPOTHESES = ("constant", "pixel", "near_gt", "mixed")
 STREAM_FIELDS = (
     "stage", "data", "kinds", "kind_weights", "width", "height", "batch_size", "num_sources", "src_pool",
     "iterations", "level_weights", "stage1_hypothesis", "fusion", "prob_eps", "lr", "lr_schedule",
-    "warmup_steps", "adam_betas", "grad_clip", "seed", "scene_reuse", "scene_pool",
+    "warmup_steps", "adam_betas", "grad_clip", "seed", "scene_reuse", "scene_pool", "wnet_only",
 )
 
 
@@ -94,6 +94,11 @@ class TrainConfig:
 
     fusion: str = "wnet"
     """Stage 3 fusion of masks and hypotheses: ``"wnet"`` (the paper) or ``"mean"`` (ablation)."""
+
+    wnet_only: bool = False
+    """Stage 3 only: optimise the W-Net alone, the D-Net frozen (ours, not the paper's). Refits the
+    fusion weights to a D-Net trained further in stage 2 since its W-Net was; no gradient flows
+    through the D-Net, so a step costs little more than the forward passes."""
 
     prob_eps: float = 1e-6
     """Masks are clamped to ``[eps, 1 - eps]`` before the logarithms of the BCE."""
@@ -235,6 +240,8 @@ class TrainConfig:
             bad("stage1_hypothesis", f"must be one of {', '.join(STAGE1_HYPOTHESES)}, got {self.stage1_hypothesis!r}")
         if self.fusion not in ("wnet", "mean"):
             bad("fusion", f"must be 'wnet' or 'mean', got {self.fusion!r}")
+        if self.wnet_only and (self.stage != 3 or self.fusion != "wnet"):
+            bad("wnet_only", "needs stage 3 with W-Net fusion (stages 1 and 2 do not train the W-Net)")
         if not 0.0 < self.prob_eps < 0.5:
             bad("prob_eps", f"must be in (0, 0.5), got {self.prob_eps}")
         if not (math.isfinite(self.lr) and self.lr > 0):

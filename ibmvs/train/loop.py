@@ -267,7 +267,7 @@ class Trainer:
         else:
             self.model = build_model(cfg)
         self.model.to(self.device)
-        self.params = trainable_parameters(self.model, cfg.stage)
+        self.params = trainable_parameters(self.model, cfg.stage, cfg.wnet_only)
         self.module = TrainingStep(self.model, cfg)
         if self.dist.distributed:  # gradients averaged over the ranks in backward
             self.module = torch.nn.parallel.DistributedDataParallel(

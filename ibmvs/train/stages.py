@@ -197,14 +197,13 @@ def stage3_loss(model: IBMVS, batch: dict, cfg: TrainConfig, rand: torch.Generat
 STAGE_LOSSES = {1: stage1_loss, 2: stage2_loss, 3: stage3_loss}
 
 
-def trainable_parameters(model: IBMVS, stage: int) -> list[nn.Parameter]:
-    """Set ``requires_grad`` for ``stage`` (W-Net frozen in stages 1 and 2) and return the
-    parameters to optimise."""
+def trainable_parameters(model: IBMVS, stage: int, wnet_only: bool = False) -> list[nn.Parameter]:
+    """Set ``requires_grad`` for ``stage`` (W-Net frozen in stages 1 and 2; with ``wnet_only``
+    everything but the W-Net frozen) and return the parameters to optimise."""
     for p in model.parameters():
-        p.requires_grad_(True)
-    if stage in (1, 2):
-        for p in model.wnets.parameters():
-            p.requires_grad_(False)
+        p.requires_grad_(not wnet_only)
+    for p in model.wnets.parameters():
+        p.requires_grad_(stage == 3)
     return [p for p in model.parameters() if p.requires_grad]
 
 

@@ -97,8 +97,9 @@ class TrainConfig:
 
     wnet_only: bool = False
     """Stage 3 only: optimise the W-Net alone, the D-Net frozen (ours, not the paper's). Refits the
-    fusion weights to a D-Net trained further in stage 2 since its W-Net was; no gradient flows
-    through the D-Net, so a step costs little more than the forward passes."""
+    fusion weights to a D-Net trained further in stage 2 since its W-Net was. No gradient flows
+    through the D-Net: the step skips its and the FPN's backward pass; the forward passes of the
+    ``t`` gradient-free iterations before the loss remain."""
 
     prob_eps: float = 1e-6
     """Masks are clamped to ``[eps, 1 - eps]`` before the logarithms of the BCE."""

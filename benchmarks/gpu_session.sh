@@ -19,7 +19,8 @@
 #             STEPS (default 100000) each stage's max_steps, LR_SCHEDULE constant (default) or cosine (decays to
 #             1 % of the lr at STEPS), S2_LR stage 2's lr (default 1e-4); S2_MIN=0 skips stage 2 (stage 3 starts from
 #             stage 1 or carry/init.pt); S3_LR stage 3's lr (default 2e-5), S3_WNET_ONLY=1 trains the W-Net alone
-#             in stage 3 (D-Net frozen: refits the fusion to a D-Net trained further)
+#             in stage 3 (D-Net frozen: refits the fusion to a D-Net trained further); S3_STEPS stage 3's own
+#             max_steps (default STEPS), e.g. for a cosine that ends within the call
 #   checks    in the background while training: JIT build of the CUDA ops, the GPU tests
 #             (pytest -m gpu), the one-rank NCCL torchrun check (benchmarks/nccl_check.sh; NCCL_CHECK=0 skips)
 #   accuracy  benchmarks/accuracy.py with the weights just trained
@@ -100,7 +101,7 @@ if has train; then
       if [ "$S3" != 0 ]; then
         W3=""; [ "${S3_WNET_ONLY:-0}" = 1 ] && W3="--wnet-only"
         stamp "train: stage 3 ${W3}"
-        python3 -m ibmvs_cli train --stage 3 --out $RUN/s3 $INIT3 --max-minutes $S3 $B3 $R3 --lr ${S3_LR:-2e-5} $W3 $COMMON
+        python3 -m ibmvs_cli train --stage 3 --out $RUN/s3 $INIT3 --max-minutes $S3 $B3 $R3 --lr ${S3_LR:-2e-5} $W3 $COMMON ${S3_STEPS:+--steps $S3_STEPS}
       fi
     fi; } > "$LOG/train.log" 2>&1
   stamp "train: done"

@@ -444,6 +444,23 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path):
         Trainer(_trainer_cfg(stage=2, lr=5e-4), tmp_path / "b", resume=True, progress=False, log=lambda m: None, dataset=data)
 
 
+def test_a_fresh_run_in_an_earlier_runs_folder_keeps_none_of_its_results(tmp_path):
+    """Without --resume, the earlier run's final.pt and log lines must not pass for the new run's
+    (an export that takes final.pt before last.pt would otherwise ship the earlier weights)."""
+    data = ListDataset([tiny_sample(1, seed=k) for k in range(3)])
+    Trainer(_trainer_cfg(stage=2), tmp_path / "r", progress=False, log=lambda m: None, dataset=data).run()
+    assert (tmp_path / "r" / "final.pt").is_file()
+    logs = []
+    again = Trainer(_trainer_cfg(stage=2, lr=5e-4, max_steps=3), tmp_path / "r", progress=False, log=logs.append,
+                    dataset=data)
+    assert again.run(stop_at=2)["status"] == "paused"
+    assert not (tmp_path / "r" / "final.pt").exists()
+    records = [json.loads(x) for x in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [1, 2] and all(r["lr"] == pytest.approx(5e-4) for r in records)  # not 1e-3
+    assert any("earlier run's final.pt, metrics.jsonl removed" in m for m in logs)
+    assert torch.load(tmp_path / "r" / "last.pt", weights_only=True)["step"] == 2
+
+
 def _scripted_validation(monkeypatch, scores):
     """Replace the validation by one that returns the objects' share under 1 % from ``scores`` in turn
     (the rooms' is half of it) and keeps a copy of the weights it saw; returns the list of those copies."""

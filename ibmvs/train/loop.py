@@ -26,7 +26,8 @@ best so far (:func:`ibmvs.train.validation.validation_score`, the mean share und
 initialised from a checkpoint (``init``) validates it first, so ``best.pt`` is never worse on
 the validation scenes than where the run started. A run resumed with other validation settings
 (:attr:`TrainConfig.validation_setting`) does not compare against ``best.pt``'s score: its next
-validation replaces it.
+validation replaces it. A fresh (not resumed) run in the folder of an earlier one first removes
+that run's ``best.pt``, ``final.pt`` and ``metrics.jsonl``.
 """
 from __future__ import annotations
 
@@ -255,8 +256,8 @@ class Trainer:
                 self.best_score = float(scored.get("score", -math.inf))
             else:  # its score is not comparable: the next validation replaces it
                 self.log(f"{best}: scored with other validation settings; the next validation replaces it")
-        elif payload is None and best.is_file() and self.dist.is_main:
-            best.unlink()  # an earlier run's; this one starts afresh
+        elif payload is None and self.dist.is_main:
+            self._clear_earlier_run()
         if payload is not None:
             saved = TrainConfig.from_dict(payload["train_config"])
             diff = cfg.stream_differences(saved)
@@ -333,6 +334,17 @@ class Trainer:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         with open(self.run_dir / METRICS, "a", encoding="utf-8") as f:
             f.write(strict_json.dumps(record) + "\n")
+
+    def _clear_earlier_run(self) -> None:
+        """A fresh run in a folder of an earlier one: drop that run's ``best.pt``, ``final.pt`` and
+        ``metrics.jsonl``, so that its best weights, its end result and its log lines are not taken
+        for this run's (``last.pt`` is replaced at this run's first checkpoint)."""
+        stale = [self.run_dir / name for name in (BEST, FINAL, METRICS) if (self.run_dir / name).is_file()]
+        for path in stale:
+            path.unlink()
+        if stale:
+            self.log(f"{self.run_dir}: an earlier run's {', '.join(p.name for p in stale)} removed; this run starts "
+                     f"afresh (--resume continues a run)")
 
     def _truncate_metrics(self, step: int) -> None:
         """Drop lines written after the checkpoint being resumed (they will be written again)."""

@@ -37,11 +37,12 @@
 #             QUICK_PROFILE=0 skips it; QUICK_RUNS="auto 1,0 0" picks the runs "CHUNK NHWC [VEC]";
 #             VEC, the 4-pixels-per-thread update kernel, defaults to NHWC's value; then
 #             benchmarks/tensor_peak.py on CUDA in bfloat16 and float32)
-# Everything it produces goes under $OUT (logs.tar, weights_fp16.pt).
+# Everything it produces goes under $OUT (logs.tar, weights_fp16.pt: only of the stages this call ran, though a
+# warm machine keeps earlier calls' /tmp/run).
 set -uo pipefail
 TRAIN_MIN=${1:-6}; shift || true
 JOBS=" ${*:-train checks accuracy} "
-OUT=${OUT:-/tmp/out}; LOG=/tmp/logs; mkdir -p "$OUT" "$LOG"
+OUT=${OUT:-/tmp/out}; LOG=/tmp/logs; rm -rf "$LOG"; mkdir -p "$OUT" "$LOG"  # (a warm machine keeps /tmp: no earlier call's logs)
 source benchmarks/device_env.sh
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv,noheader | tee "$LOG/gpu.txt"
 python3 -c "import torch,sys;print('torch',torch.__version__,'cuda',torch.version.cuda,'py',sys.version.split()[0])" | tee -a "$LOG/gpu.txt"
@@ -78,14 +79,17 @@ if has train; then
     if cmp -s carry/init.pt ibmvs/weights/ibmvs_default.pt; then stamp "train: init carry/init.pt = the shipped weights"
     else stamp "train: init carry/init.pt, NOT the shipped weights (sha256 $(sha256sum carry/init.pt | cut -c1-16))"; fi
   fi
+  RAN=""  # the stages this call ran: only their folders are exported (a warm machine keeps earlier calls' /tmp/run)
   { if [ -f carry/resume_s3.pt ]; then
       stamp "train: stage 3 from carry/resume_s3.pt"
       python3 -m ibmvs_cli train --stage 3 --out $RUN/s3 --init carry/resume_s3.pt --max-minutes $S3 $B3 $R3 --lr 2e-5 $COMMON
+      RAN="s3"
     else
       INIT2=$INIT1
       if [ "$S1" != 0 ]; then
         stamp "train: stage 1"
         python3 -m ibmvs_cli train --stage 1 --out $RUN/s1 --max-minutes $S1 $B1 $R1 $H1 --lr ${S1_LR:-2e-4} $INIT1 $COMMON
+        RAN="$RAN s1"
         INIT2="--init $RUN/s1/last.pt"
       fi
       INIT3="--init $RUN/s2/last.pt"
@@ -98,23 +102,25 @@ if has train; then
         stamp "train: stage 2"
         python3 -m ibmvs_cli train --stage 2 --out $RUN/s2 $INIT2 --max-minutes $S2 $B2 $R2 --lr ${S2_LR:-1e-4} $COMMON
       fi
+      [ "$S2" != 0 ] && RAN="$RAN s2"
       if [ "$S3" != 0 ]; then
         W3=""; [ "${S3_WNET_ONLY:-0}" = 1 ] && W3="--wnet-only"
         stamp "train: stage 3 ${W3}"
         python3 -m ibmvs_cli train --stage 3 --out $RUN/s3 $INIT3 --max-minutes $S3 $B3 $R3 --lr ${S3_LR:-2e-5} $W3 $COMMON ${S3_STEPS:+--steps $S3_STEPS}
+        RAN="$RAN s3"
       fi
     fi; } > "$LOG/train.log" 2>&1
   stamp "train: done"
-  for s in s1 s2 s3; do
+  for s in $RAN; do
     cp "$RUN/$s/metrics.jsonl" "$LOG/metrics_$s.jsonl" 2>/dev/null; cp "$RUN/$s/config.json" "$LOG/config_$s.json" 2>/dev/null
   done
   # stage 2's checkpoint too (mean fusion), in case stage 3's W-Net turns out no better than the mean
-  python3 - "$RUN" "$OUT" <<'PY'
+  python3 - "$RUN" "$OUT" $RAN <<'PY'
 import sys, torch, pathlib
-run, out = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2])
+run, out, ran = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2]), set(sys.argv[3:])
 for stage, name, files in (("s3", "weights_fp16.pt", ("final.pt", "last.pt")), ("s2", "weights_s2_fp16.pt", ("final.pt", "last.pt")),
                            ("s3", "weights_best_fp16.pt", ("best.pt",)), ("s2", "weights_s2_best_fp16.pt", ("best.pt",))):
-    cands = [run / stage / f for f in files if (run / stage / f).is_file()]
+    cands = [run / stage / f for f in files if stage in ran and (run / stage / f).is_file()]
     if not cands:
         continue
     p = torch.load(cands[0], map_location="cpu", weights_only=True)

@@ -450,6 +450,10 @@ def test_a_fresh_run_in_an_earlier_runs_folder_keeps_none_of_its_results(tmp_pat
     data = ListDataset([tiny_sample(1, seed=k) for k in range(3)])
     Trainer(_trainer_cfg(stage=2), tmp_path / "r", progress=False, log=lambda m: None, dataset=data).run()
     assert (tmp_path / "r" / "final.pt").is_file()
+    with pytest.raises(InputError):  # bad input: nothing of the earlier run is lost
+        Trainer(_trainer_cfg(stage=2, init=str(tmp_path / "missing.pt")), tmp_path / "r", progress=False,
+                log=lambda m: None, dataset=data)
+    assert (tmp_path / "r" / "final.pt").is_file() and (tmp_path / "r" / "metrics.jsonl").read_text()
     logs = []
     again = Trainer(_trainer_cfg(stage=2, lr=5e-4, max_steps=3), tmp_path / "r", progress=False, log=logs.append,
                     dataset=data)

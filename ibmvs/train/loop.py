@@ -27,7 +27,7 @@ initialised from a checkpoint (``init``) validates it first, so ``best.pt`` is n
 the validation scenes than where the run started. A run resumed with other validation settings
 (:attr:`TrainConfig.validation_setting`) does not compare against ``best.pt``'s score: its next
 validation replaces it. A fresh (not resumed) run in the folder of an earlier one first removes
-that run's ``best.pt``, ``final.pt`` and ``metrics.jsonl``.
+that run's ``best.pt``, ``final.pt`` and ``metrics.jsonl`` when it starts (:meth:`Trainer.run`).
 """
 from __future__ import annotations
 
@@ -256,8 +256,9 @@ class Trainer:
                 self.best_score = float(scored.get("score", -math.inf))
             else:  # its score is not comparable: the next validation replaces it
                 self.log(f"{best}: scored with other validation settings; the next validation replaces it")
-        elif payload is None and self.dist.is_main:
-            self._clear_earlier_run()
+        # a fresh run clears an earlier run's results when it starts, not here: bad input found
+        # below (an unreadable --init, say) must leave them as they are
+        self._clear_pending = payload is None and self.dist.is_main
         if payload is not None:
             saved = TrainConfig.from_dict(payload["train_config"])
             diff = cfg.stream_differences(saved)
@@ -416,6 +417,9 @@ class Trainer:
             ``{"status": "done" | "paused", "step", "final": path or None, "validation": dict or None}``.
         """
         cfg = self.cfg
+        if self._clear_pending:
+            self._clear_earlier_run()
+            self._clear_pending = False
         if self.dist.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             atomic_write_text(self.run_dir / CONFIG, json.dumps(cfg.to_dict(), indent=2) + "\n")

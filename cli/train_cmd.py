@@ -142,6 +142,6 @@ def command(ctx, **params):
         return
     click.echo(f"stage {cfg.stage}: {result['status']} at step {result['step']}/{cfg.max_steps}")
     if result["validation"]:
-        click.echo(f"validation: {format_validation(result['validation'])}")
+        click.echo(f"validation at step {result['validation_step']}: {format_validation(result['validation'])}")
     if result["final"]:
         click.echo(f"final model: {result['final']}")

@@ -425,7 +425,8 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path):
     assert straight.run()["status"] == "done"
 
     first = Trainer(cfg, tmp_path / "b", progress=False, log=lambda m: None, dataset=data)
-    assert first.run(stop_at=2) == {"status": "paused", "step": 2, "final": None, "validation": None}
+    assert first.run(stop_at=2) == {"status": "paused", "step": 2, "final": None, "validation": None,
+                                    "validation_step": None}
     assert not (tmp_path / "b" / "final.pt").exists()
     logs = []
     second = Trainer(cfg, tmp_path / "b", resume=True, progress=False, log=logs.append, dataset=data)
@@ -508,8 +509,11 @@ def test_best_checkpoint_keeps_the_best_validated_weights_across_a_resume(tmp_pa
     other = Trainer(_trainer_cfg(stage=2, init=init, validate_every=1, val_scenes=1, val_sources=2), tmp_path / "b",
                     resume=True, progress=False, log=logs.append, dataset=data)
     assert other.best_score == -math.inf and any("other validation settings" in m for m in logs)
-    second.run(stop_at=3)  # step 3 scores 0.5 < 0.6: best.pt stays
+    paused = second.run(stop_at=3)  # step 3 scores 0.5 < 0.6: best.pt stays
     assert torch.load(tmp_path / "b" / "best.pt", weights_only=True)["step"] == 2
+    assert paused["validation_step"] == 3 and paused["validation"]["object"]["under_1"] == 0.5
+    last = torch.load(tmp_path / "b" / "last.pt", weights_only=True)
+    assert last["validation_step"] == 3 and last["validation"]["object"]["under_1"] == 0.5
     Trainer(cfg, tmp_path / "b", resume=True, progress=False, log=lambda m: None, dataset=data).run()
     best = torch.load(tmp_path / "b" / "best.pt", weights_only=True)
     assert best["step"] == 4 and best["score"] == pytest.approx(0.6)
@@ -520,6 +524,23 @@ def test_best_checkpoint_keeps_the_best_validated_weights_across_a_resume(tmp_pa
     Trainer(_trainer_cfg(stage=2, init=init, val_scenes=1), tmp_path / "b", progress=False, log=lambda m: None,
             dataset=data).run()
     assert not (tmp_path / "b" / "best.pt").exists() and len(seen) == 6
+
+
+def test_a_paused_run_reports_the_step_its_validation_measured(tmp_path, monkeypatch):
+    """A pause does not validate: the validation a paused run returns and saves is of an earlier step,
+    and says which (a log once read the step-600 numbers as the paused step 790's)."""
+    data = ListDataset([tiny_sample(1, seed=k) for k in range(3)])
+    _scripted_validation(monkeypatch, [0.2, 0.4])
+    cfg = _trainer_cfg(stage=2, validate_every=2, val_scenes=1)
+    paused = Trainer(cfg, tmp_path / "r", progress=False, log=lambda m: None, dataset=data).run(stop_at=3)
+    assert (paused["step"], paused["validation_step"], paused["validation"]["object"]["under_1"]) == (3, 2, 0.2)
+    last = torch.load(tmp_path / "r" / "last.pt", weights_only=True)
+    assert (last["step"], last["validation_step"]) == (3, 2)
+    resumed = Trainer(cfg, tmp_path / "r", resume=True, progress=False, log=lambda m: None, dataset=data)
+    assert resumed.last_validation_step == 2
+    done = resumed.run()  # validated afresh at the end
+    assert (done["step"], done["validation_step"], done["validation"]["object"]["under_1"]) == (4, 4, 0.4)
+    assert torch.load(tmp_path / "r" / "final.pt", weights_only=True)["validation_step"] == 4
 
 
 def test_validation_uses_val_sources_views(tmp_path):
@@ -626,6 +647,7 @@ def test_cli_train_writes_the_run_folder(tmp_path):
     assert [r["step"] for r in train] == [1, 2] and all(math.isfinite(r["loss"]) for r in train)
     assert set(train[0]) >= {"loss", "levels", "lr", "time"} and train[0]["lr"] == 1e-4
     assert len(val) == 1 and {"object", "room"} <= set(val[0]) and 0 <= val[0]["object"]["under_1"] <= 1
+    assert "validation at step 2: object: <1%" in res.output
     cfg = json.loads((out / "config.json").read_text())
     assert (cfg["width"], cfg["height"], cfg["max_steps"], cfg["stage"], cfg["scene_reuse"]) == (48, 32, 2, 1, 2)
     assert isinstance(load_model(out / "final.pt"), IBMVS)

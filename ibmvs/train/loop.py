@@ -245,6 +245,7 @@ class Trainer:
         self.step = 0
         self.elapsed = 0.0  # training seconds over all invocations
         self.last_validation: dict | None = None
+        self.last_validation_step: int | None = None  # the step last_validation measured (a pause does not validate)
         self.best_score = -math.inf  # validation_score of best.pt
         self.skipped_steps = 0
         last = self.run_dir / LAST
@@ -280,6 +281,7 @@ class Trainer:
             self.step = int(payload["step"])
             self.elapsed = float(payload.get("elapsed", 0.0))
             self.last_validation = payload.get("validation")
+            self.last_validation_step = payload.get("validation_step")
             _set_rng_state(payload.get("rng", {}))
             if self.dist.is_main:
                 self._truncate_metrics(self.step)
@@ -368,7 +370,8 @@ class Trainer:
         if self.dist.is_main:
             save_checkpoint(path, self.model, optimizer=self.optimizer.state_dict(), step=self.step,
                             stage=self.cfg.stage, rng=_rng_state(), train_config=self.cfg.to_dict(),
-                            elapsed=self.elapsed, validation=self.last_validation)
+                            elapsed=self.elapsed, validation=self.last_validation,
+                            validation_step=self.last_validation_step)
         self.dist.barrier()
         return path
 
@@ -378,7 +381,8 @@ class Trainer:
         path = self.run_dir / name
         if self.dist.is_main:
             save_checkpoint(path, self.model, step=self.step, stage=self.cfg.stage, train_config=self.cfg.to_dict(),
-                            elapsed=self.elapsed, validation=self.last_validation, **extra)
+                            elapsed=self.elapsed, validation=self.last_validation,
+                            validation_step=self.last_validation_step, **extra)
         self.dist.barrier()
         return path
 
@@ -393,7 +397,7 @@ class Trainer:
         if self._val_scenes is None:
             self._val_scenes = validation_scenes(cfg.kinds, v.scenes, v.sources, v.width, v.height, self.device)
         result = validate(self.model, self._val_scenes, v.iterations, cfg.amp)
-        self.last_validation = result
+        self.last_validation, self.last_validation_step = result, self.step
         self._metrics({"type": "val", "step": self.step, "stage": cfg.stage, **result})
         score = validation_score(result)
         better = score > self.best_score and self._validates_during_run  # (at the end only: final.pt is it)
@@ -414,7 +418,9 @@ class Trainer:
         ``stop_at`` pauses the run after that step as if the time budget had run out (tests).
 
         Returns:
-            ``{"status": "done" | "paused", "step", "final": path or None, "validation": dict or None}``.
+            ``{"status": "done" | "paused", "step", "final": path or None, "validation": dict or None,
+            "validation_step": int or None}``: a paused run does not validate, so its validation may be
+            of an earlier step than ``step``.
         """
         cfg = self.cfg
         if self._clear_pending:
@@ -472,7 +478,7 @@ class Trainer:
         if self.skipped_steps:
             self.log(f"warning: {self.skipped_steps} steps skipped for a non-finite loss")
         return {"status": status, "step": self.step, "final": str(final) if final else None,
-                "validation": self.last_validation}
+                "validation": self.last_validation, "validation_step": self.last_validation_step}
 
     def _log_window(self, window: list[dict], seconds: float) -> None:
         good = [r for r in window if not r.get("skipped")]

@@ -126,6 +126,7 @@ def training_record(out: Path, recipe=DEFAULT_RECIPE, device: str = "auto") -> d
             "size": [cfg["width"], cfg["height"]], "batch_size": cfg["batch_size"], "num_sources": cfg["num_sources"],
             "iterations": cfg["iterations"], "lr": cfg["lr"], "lr_schedule": cfg["lr_schedule"],
             "grad_clip": cfg["grad_clip"], "validation": payload.get("validation"),
+            "validation_step": payload.get("validation_step"),
         })
     return {
         "recipe": "ibmvs.train.recipe.DEFAULT_RECIPE" if recipe is DEFAULT_RECIPE else "custom",

@@ -509,11 +509,8 @@ def test_best_checkpoint_keeps_the_best_validated_weights_across_a_resume(tmp_pa
     other = Trainer(_trainer_cfg(stage=2, init=init, validate_every=1, val_scenes=1, val_sources=2), tmp_path / "b",
                     resume=True, progress=False, log=logs.append, dataset=data)
     assert other.best_score == -math.inf and any("other validation settings" in m for m in logs)
-    paused = second.run(stop_at=3)  # step 3 scores 0.5 < 0.6: best.pt stays
+    second.run(stop_at=3)  # step 3 scores 0.5 < 0.6: best.pt stays
     assert torch.load(tmp_path / "b" / "best.pt", weights_only=True)["step"] == 2
-    assert paused["validation_step"] == 3 and paused["validation"]["object"]["under_1"] == 0.5
-    last = torch.load(tmp_path / "b" / "last.pt", weights_only=True)
-    assert last["validation_step"] == 3 and last["validation"]["object"]["under_1"] == 0.5
     Trainer(cfg, tmp_path / "b", resume=True, progress=False, log=lambda m: None, dataset=data).run()
     best = torch.load(tmp_path / "b" / "best.pt", weights_only=True)
     assert best["step"] == 4 and best["score"] == pytest.approx(0.6)

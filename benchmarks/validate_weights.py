@@ -1,10 +1,12 @@
-"""Quick depth accuracy of a checkpoint on held-out synthetic validation scenes (CPU-sized).
+"""Quick depth accuracy of checkpoints on held-out synthetic validation scenes (CPU-sized).
 
-    python benchmarks/validate_weights.py CKPT [--fusion mean|wnet] [--size WxH] [--trace] [--sharpen K]
+    python benchmarks/validate_weights.py CKPT [CKPT ...] [--fusion mean|wnet] [--size WxH] [--trace]
+        [--scenes N] [--device cpu|cuda] [--sharpen K]
 
-Seeds 500-502 per kind lie in the validation range (0-999) that training never uses. Each scene
-has 5 views at 128x96 (``--size``); view 0 is the reference, views 1-4 the sources (S = 4), T = 8, depth range
-[0.95 min, 1.05 max] of the valid GT depths. Prints one JSON object (pixel-pooled per kind).
+Seeds 500-502 per kind (``--scenes N``: 500 .. 500+N-1) lie in the validation range (0-999) that training
+never uses. Each scene has 5 views at 128x96 (``--size``); view 0 is the reference, views 1-4 the sources
+(S = 4), T = 8, depth range [0.95 min, 1.05 max] of the valid GT depths. The scenes are rendered once and
+every checkpoint sees the same ones. Prints one JSON object per checkpoint, one per line (pixel-pooled per kind).
 With ``--trace`` it adds, per kind and iteration, :func:`ibmvs.eval.decisions.decision_trace`
 (share of right decisions and of pixels still within reach of their GT). ``--sharpen K`` is an
 experiment, not an inference option: the update (Eq. 2) uses ``sigmoid(K logit(B))`` instead of the
@@ -28,48 +30,69 @@ from ibmvs.eval.depth import depth_metrics
 from ibmvs.geometry import relative_pose
 from ibmvs.model import ViewCameras, estimate_depth, load_model
 
-SEEDS = (500, 501, 502)
+FIRST_SEED = 500
 
 
 @click.command()
-@click.argument("checkpoint")
+@click.argument("checkpoints", nargs=-1, required=True)
 @click.option("--fusion", type=click.Choice(["checkpoint", "mean", "wnet"]), default="checkpoint", show_default=True)
 @click.option("--size", default="128x96", show_default=True, help="WIDTHxHEIGHT of the validation scenes.")
 @click.option("--trace", is_flag=True, help="Also report the decisions of every iteration against the GT.")
+@click.option("--scenes", type=click.IntRange(1, 500), default=3, show_default=True, help="Scenes per kind.")
+@click.option("--first-seed", type=click.IntRange(0, 999), default=FIRST_SEED, show_default=True,
+              help="Seed of the first scene (the validation range is 0-999).")
+@click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
 @click.option("--sharpen", type=float, default=None, help="Experiment: masks in the update sharpened by this factor.")
-def main(checkpoint, fusion, size, trace, sharpen):
-    torch.set_num_threads(1)
+def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen):
+    if first_seed + scenes > 1000:
+        raise click.UsageError(f"--first-seed {first_seed} --scenes {scenes} leaves the validation seeds 0-999")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise click.UsageError("--device: CUDA is not available")
+    if device == "cpu":
+        torch.set_num_threads(1)  # as every CPU record of this script was made
     if sharpen is not None:
         sharpen_update_masks(sharpen)
     keep_freed_host_memory()  # as the ibmvs command: CPU inference reuses freed buffers
     width, height = (int(x) for x in size.lower().split("x"))
-    model = load_model(checkpoint)
-    if fusion != "checkpoint":
-        model.cfg.fusion = fusion
-    result = {}
-    for kind in ("object", "room"):
-        preds, gts, traces = [], [], []
-        for seed in SEEDS:
-            sc = generate_scene(SynthConfig(kind=kind, num_views=5, width=width, height=height, seed=seed))
-            R, t = relative_pose(sc.R[0].double(), sc.t[0].double(), sc.R[1:].double(), sc.t[1:].double())
-            cams = ViewCameras(sc.K[:1], sc.K[1:][None], R[None].float(), t[None].float())
-            d_min, d_max = sc.depth_ranges[0]
-            out = estimate_depth(model, sc.images[:1], sc.images[1:][None], cams, d_min[None], d_max[None], 8,
-                                 return_history=trace)
-            if trace:
-                traces.append(decision_trace(out.history, sc.depths[0], float(d_min), float(d_max), model.cfg.fusion))
-            preds.append(out.depth[0, 0].numpy().ravel())
-            gts.append(sc.depths[0].numpy().ravel())
-        m = depth_metrics(np.concatenate(preds)[None], np.concatenate(gts)[None])
-        result[kind] = {"under_1": m["under"]["1%"], "under_2": m["under"]["2%"], "under_5": m["under"]["5%"],
-                        "abs_rel": m["abs_rel"]}
+    seeds = range(first_seed, first_seed + scenes)
+    rendered = {kind: [generate_scene(SynthConfig(kind=kind, num_views=5, width=width, height=height, seed=seed))
+                       for seed in seeds] for kind in ("object", "room")}
+    setting = (f"seeds {seeds[0]}-{seeds[-1]} per kind (validation range), {width}x{height}, reference view 0, "
+               "S=4 (views 1-4), T=8, GT depth range [0.95 min, 1.05 max]"
+               + ("" if sharpen is None else f"; update masks sharpened, K = {sharpen}"))
+    for checkpoint in checkpoints:
+        model = load_model(checkpoint, device)
+        if fusion != "checkpoint":
+            model.cfg.fusion = fusion
+        result = {"checkpoint": checkpoint}
+        for kind, kind_scenes in rendered.items():
+            result[kind] = evaluate(model, kind_scenes, trace, device)
+        result["setting"] = setting
+        click.echo(json.dumps(result))
+
+
+def evaluate(model, scenes, trace: bool, device) -> dict:
+    """Pixel-pooled depth metrics (and, with ``trace``, the pooled decision trace) of ``model`` on ``scenes``."""
+    preds, gts, traces = [], [], []
+    for sc in scenes:
+        R, t = relative_pose(sc.R[0].double(), sc.t[0].double(), sc.R[1:].double(), sc.t[1:].double())
+        cams = ViewCameras(sc.K[:1], sc.K[1:][None], R[None].float(), t[None].float()).to(device)
+        d_min, d_max = sc.depth_ranges[0]
+        with torch.no_grad():
+            out = estimate_depth(model, sc.images[:1].to(device), sc.images[1:][None].to(device), cams,
+                                 d_min[None].to(device), d_max[None].to(device), 8, return_history=trace)
         if trace:
-            result[kind]["trace"] = [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}
-                                     for r in pool_traces(traces)]
-    result["setting"] = (f"seeds {SEEDS[0]}-{SEEDS[-1]} per kind (validation range), {width}x{height}, reference view 0, "
-                         "S=4 (views 1-4), T=8, GT depth range [0.95 min, 1.05 max]"
-                         + ("" if sharpen is None else f"; update masks sharpened, K = {sharpen}"))
-    click.echo(json.dumps(result))
+            traces.append(decision_trace(out.history, sc.depths[0].to(device), float(d_min), float(d_max),
+                                         model.cfg.fusion))
+        preds.append(out.depth[0, 0].float().cpu().numpy().ravel())
+        gts.append(sc.depths[0].numpy().ravel())
+    m = depth_metrics(np.concatenate(preds)[None], np.concatenate(gts)[None])
+    result = {"under_1": m["under"]["1%"], "under_2": m["under"]["2%"], "under_5": m["under"]["5%"],
+              "abs_rel": m["abs_rel"]}
+    if trace:
+        result["trace"] = [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}
+                           for r in pool_traces(traces)]
+    return result
 
 
 def sharpen_update_masks(k: float) -> None:

@@ -520,6 +520,32 @@ def test_average_checkpoints_is_the_float64_mean(tmp_path):
         average_checkpoints([tmp_path / "m0.pt", tmp_path / "missing.pt"])
 
 
+def test_weighted_average_is_the_float64_interpolation(tmp_path):
+    from ibmvs.errors import InputError
+    from ibmvs.model import average_checkpoints
+
+    cfg = ModelConfig(features=(8, 4, 2), fpn_base_channels=4, fusion="wnet")
+    states = []
+    for seed in range(2):
+        torch.manual_seed(seed)
+        model = IBMVS(cfg).half()  # as the shipped weights: one rounding of the float64 mix to float16
+        states.append(model.state_dict())
+        save_checkpoint(tmp_path / f"m{seed}.pt", model)
+    paths = [tmp_path / "m0.pt", tmp_path / "m1.pt"]
+    mix = average_checkpoints(paths, weights=(0.25, 0.75))
+    assert mix["average_weights"] == [0.25, 0.75]
+    for k, v in mix["state_dict"].items():
+        a, b = states[0][k], states[1][k]
+        want = (0.25 * a.double() + 0.75 * b.double()).to(a.dtype) if a.is_floating_point() else a
+        assert v.dtype == a.dtype and torch.equal(v, want), k
+    halves = average_checkpoints(paths, weights=(0.5, 0.5))["state_dict"]
+    plain = average_checkpoints(paths)["state_dict"]
+    assert all(torch.equal(halves[k], plain[k]) for k in plain)
+    for bad in [(0.5,), (0.3, 0.3), (1.5, -0.5)]:
+        with pytest.raises(InputError, match="positive weights summing to 1"):
+            average_checkpoints(paths, weights=bad)
+
+
 def test_average_weights_script_writes_a_loadable_mean_and_fails_in_one_line(tmp_path):
     from click.testing import CliRunner
 
@@ -537,3 +563,12 @@ def test_average_weights_script_writes_a_loadable_mean_and_fails_in_one_line(tmp
         torch.testing.assert_close(got[k], (a[k] + b[k]) / 2, msg=k)
     res = CliRunner().invoke(script.main, [str(tmp_path / "bad.pt"), str(tmp_path / "m0.pt"), str(tmp_path / "nope.pt")])
     assert res.exit_code == 2 and "nope.pt: checkpoint not found" in res.output and not (tmp_path / "bad.pt").exists()
+    res = CliRunner().invoke(script.main, [str(tmp_path / "mix.pt"), str(tmp_path / "m0.pt"), str(tmp_path / "m1.pt"),
+                                           "--weights", "0.25,0.75"])
+    assert res.exit_code == 0, res.output
+    got = load_model(tmp_path / "mix.pt").state_dict()
+    for k in got:
+        torch.testing.assert_close(got[k], (0.25 * a[k].double() + 0.75 * b[k].double()).to(got[k].dtype), msg=k)
+    res = CliRunner().invoke(script.main, [str(tmp_path / "bad.pt"), str(tmp_path / "m0.pt"), str(tmp_path / "m1.pt"),
+                                           "--weights", "0.3,0.3"])
+    assert res.exit_code == 2 and "summing to 1" in res.output and not (tmp_path / "bad.pt").exists()

@@ -1,6 +1,7 @@
 """benchmarks/validate_weights.py's --sharpen experiment: what the update receives instead of B."""
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -32,3 +33,32 @@ def test_sharpen_replaces_the_masks_of_the_update(script, k):
     torch.testing.assert_close(h, expected, rtol=1e-9, atol=1e-12)
     unsharpened, _ = ref.hypothesis_update(inv, masks, logits, step, "wnet")
     assert (h - unsharpened).abs().max() > 1e-3  # it did change something
+
+
+def test_several_checkpoints_see_the_same_scenes(tmp_path):
+    """Each checkpoint's line equals what a run with that checkpoint alone prints."""
+    from click.testing import CliRunner
+
+    from ibmvs.model import IBMVS, ModelConfig
+    from ibmvs.model.checkpoint import DEFAULT_WEIGHTS, save_checkpoint
+
+    script = load_benchmark("validate_weights")
+    torch.manual_seed(0)
+    other = tmp_path / "untrained.pt"
+    save_checkpoint(other, IBMVS(ModelConfig()))
+    args = ["--fusion", "wnet", "--size", "48x32", "--scenes", "1", "--first-seed", "7", "--trace"]
+    alone = CliRunner().invoke(script.main, [str(other), *args])
+    both = CliRunner().invoke(script.main, [str(DEFAULT_WEIGHTS), str(other), *args])
+    assert alone.exit_code == 0 and both.exit_code == 0, (alone.output, both.output)
+    lines = [json.loads(line) for line in both.output.splitlines()]
+    assert [r["checkpoint"] for r in lines] == [str(DEFAULT_WEIGHTS), str(other)]
+    assert lines[1] == json.loads(alone.output)
+    assert lines[0]["object"] != lines[1]["object"]  # two networks, two results
+    assert lines[1]["setting"].startswith("seeds 7-7 per kind") and "48x32" in lines[1]["setting"]
+
+
+def test_seeds_outside_the_validation_range_are_refused():
+    from click.testing import CliRunner
+
+    r = CliRunner().invoke(load_benchmark("validate_weights").main, ["x.pt", "--first-seed", "990", "--scenes", "16"])
+    assert r.exit_code == 2 and "validation seeds 0-999" in r.output

@@ -49,21 +49,28 @@ def read_checkpoint(path) -> dict:
     return payload
 
 
-def average_checkpoints(paths) -> dict:
-    """Checkpoint whose floating-point weights are the element-wise mean of those of ``paths``.
+def average_checkpoints(paths, weights=None) -> dict:
+    """Checkpoint whose floating-point weights are the element-wise (weighted) mean of those of ``paths``.
 
     Averaging the weights of one run's checkpoints a few hundred steps apart is a cheap guard
-    against the step-to-step noise of a constant-lr run. The checkpoints must share the network
-    config and state-dict keys (one run, or runs from the same weights); non-float entries must
-    be equal. The mean is taken in float64 and stored in the first checkpoint's dtypes. Returns
-    ``{format, version, config, state_dict, averaged_from}``.
+    against the step-to-step noise of a constant-lr run; a point on the line between weights and
+    their fine-tuned continuation (``weights=(1 - a, a)``) is another. The checkpoints must share the
+    network config and state-dict keys (one run, or runs from the same weights); non-float entries
+    must be equal. ``weights``: one positive share per checkpoint, summing to 1 (default: equal).
+    The mean is taken in float64 and stored in the first checkpoint's dtypes. Returns
+    ``{format, version, config, state_dict, averaged_from}`` (and ``average_weights`` if given).
     """
     paths = [Path(p) for p in paths]
     if not paths:
         raise InputError("average_checkpoints: no checkpoints given")
+    if weights is not None:
+        weights = [float(w) for w in weights]
+        if len(weights) != len(paths) or min(weights) <= 0 or abs(sum(weights) - 1) > 1e-9:
+            raise InputError(f"average_checkpoints: need {len(paths)} positive weights summing to 1, got {weights}")
+    share = (lambda i: 1.0) if weights is None else (lambda i: weights[i])
     first = read_checkpoint(paths[0])
-    sums = {k: v.double() if v.is_floating_point() else v for k, v in first["state_dict"].items()}
-    for path in paths[1:]:
+    sums = {k: v.double() * share(0) if v.is_floating_point() else v for k, v in first["state_dict"].items()}
+    for i, path in enumerate(paths[1:], start=1):
         other = read_checkpoint(path)
         if other["config"] != first["config"] or other["state_dict"].keys() != sums.keys():
             raise InputError(f"{path}: not the same network as {paths[0]} (config or weights differ in layout)")
@@ -71,12 +78,16 @@ def average_checkpoints(paths) -> dict:
             if v.shape != sums[k].shape:
                 raise InputError(f"{path}: {k} has shape {tuple(v.shape)}, {paths[0]} {tuple(sums[k].shape)}")
             if v.is_floating_point():
-                sums[k] += v.double()
+                sums[k] += v.double() * share(i)
             elif not torch.equal(v, sums[k]):
                 raise InputError(f"{path}: non-float entry {k} differs from {paths[0]}'s")
-    state = {k: (v / len(paths)).to(first["state_dict"][k].dtype) if v.is_floating_point() else v for k, v in sums.items()}
-    return {"format": FORMAT, "version": VERSION, "config": first["config"], "state_dict": state,
-            "averaged_from": [str(p) for p in paths]}
+    divisor = len(paths) if weights is None else 1.0
+    state = {k: (v / divisor).to(first["state_dict"][k].dtype) if v.is_floating_point() else v for k, v in sums.items()}
+    payload = {"format": FORMAT, "version": VERSION, "config": first["config"], "state_dict": state,
+               "averaged_from": [str(p) for p in paths]}
+    if weights is not None:
+        payload["average_weights"] = weights
+    return payload
 
 
 def load_model(path=None, device="cpu") -> IBMVS:

@@ -1,10 +1,10 @@
 """Quick depth accuracy of checkpoints on held-out synthetic validation scenes (CPU-sized).
 
     python benchmarks/validate_weights.py CKPT [CKPT ...] [--fusion mean|wnet] [--size WxH] [--trace]
-        [--scenes N] [--device cpu|cuda] [--sharpen K]
+        [--scenes N] [--first-seed S] [--device cpu|cuda] [--sharpen K]
 
-Seeds 500-502 per kind (``--scenes N``: 500 .. 500+N-1) lie in the validation range (0-999) that training
-never uses. Each scene has 5 views at 128x96 (``--size``); view 0 is the reference, views 1-4 the sources
+Seeds 500-502 per kind (``--first-seed S --scenes N``: S .. S+N-1) lie in the validation range (0-999)
+that training never uses. Each scene has 5 views at 128x96 (``--size``); view 0 is the reference, views 1-4 the sources
 (S = 4), T = 8, depth range [0.95 min, 1.05 max] of the valid GT depths. The scenes are rendered once and
 every checkpoint sees the same ones. Prints one JSON object per checkpoint, one per line (pixel-pooled per kind).
 With ``--trace`` it adds, per kind and iteration, :func:`ibmvs.eval.decisions.decision_trace`
@@ -78,9 +78,8 @@ def evaluate(model, scenes, trace: bool, device) -> dict:
         R, t = relative_pose(sc.R[0].double(), sc.t[0].double(), sc.R[1:].double(), sc.t[1:].double())
         cams = ViewCameras(sc.K[:1], sc.K[1:][None], R[None].float(), t[None].float()).to(device)
         d_min, d_max = sc.depth_ranges[0]
-        with torch.no_grad():
-            out = estimate_depth(model, sc.images[:1].to(device), sc.images[1:][None].to(device), cams,
-                                 d_min[None].to(device), d_max[None].to(device), 8, return_history=trace)
+        out = estimate_depth(model, sc.images[:1].to(device), sc.images[1:][None].to(device), cams,
+                             d_min[None].to(device), d_max[None].to(device), 8, return_history=trace)
         if trace:
             traces.append(decision_trace(out.history, sc.depths[0].to(device), float(d_min), float(d_max),
                                          model.cfg.fusion))

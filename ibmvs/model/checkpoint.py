@@ -67,10 +67,11 @@ def average_checkpoints(paths, weights=None) -> dict:
         weights = [float(w) for w in weights]
         if len(weights) != len(paths) or min(weights) <= 0 or abs(sum(weights) - 1) > 1e-9:
             raise InputError(f"average_checkpoints: need {len(paths)} positive weights summing to 1, got {weights}")
-    share = (lambda i: 1.0) if weights is None else (lambda i: weights[i])
+    # equal shares stay a plain sum divided by n, so earlier means (n = 3) are reproduced bit for bit
+    shares, divisor = ([1.0] * len(paths), len(paths)) if weights is None else (weights, 1.0)
     first = read_checkpoint(paths[0])
-    sums = {k: v.double() * share(0) if v.is_floating_point() else v for k, v in first["state_dict"].items()}
-    for i, path in enumerate(paths[1:], start=1):
+    sums = {k: v.double() * shares[0] if v.is_floating_point() else v for k, v in first["state_dict"].items()}
+    for share, path in zip(shares[1:], paths[1:]):
         other = read_checkpoint(path)
         if other["config"] != first["config"] or other["state_dict"].keys() != sums.keys():
             raise InputError(f"{path}: not the same network as {paths[0]} (config or weights differ in layout)")
@@ -78,10 +79,9 @@ def average_checkpoints(paths, weights=None) -> dict:
             if v.shape != sums[k].shape:
                 raise InputError(f"{path}: {k} has shape {tuple(v.shape)}, {paths[0]} {tuple(sums[k].shape)}")
             if v.is_floating_point():
-                sums[k] += v.double() * share(i)
+                sums[k] += v.double() * share
             elif not torch.equal(v, sums[k]):
                 raise InputError(f"{path}: non-float entry {k} differs from {paths[0]}'s")
-    divisor = len(paths) if weights is None else 1.0
     state = {k: (v / divisor).to(first["state_dict"][k].dtype) if v.is_floating_point() else v for k, v in sums.items()}
     payload = {"format": FORMAT, "version": VERSION, "config": first["config"], "state_dict": state,
                "averaged_from": [str(p) for p in paths]}

@@ -36,7 +36,7 @@ import torch.nn.functional as F
 
 from ibmvs.data.synthetic import sample_training_batch
 from ibmvs.errors import InputError
-from ibmvs.geometry import backproject, inverse_3x3, pixel_centers, project, to_grid_coords, transform
+from ibmvs.geometry import VISIBILITY_TOLERANCE, source_visibility
 from ibmvs.io import atomic_write_text, strict_json
 from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, LevelOutput, load_model
 
@@ -47,36 +47,6 @@ from accuracy import AccuracyConfig, _pct, held_out_seeds, run_network, run_plan
 TEXTURE_EDGES = (0.0, 0.01, 0.02, 0.04, 0.08, float("inf"))
 #: ``w_s`` of a source that does not see the pixel in the GT-visibility fusion (``exp(-30)`` ~ 1e-13).
 ORACLE_HIDDEN_LOGIT = 30.0
-#: Relative depth agreement that counts a source pixel as showing the same surface point.
-VISIBILITY_TOLERANCE = 0.01
-
-
-def source_visibility(ref_depth: torch.Tensor, src_depths: torch.Tensor, ref_K: torch.Tensor, src_K: torch.Tensor,
-                      rel_R: torch.Tensor, rel_t: torch.Tensor, tol: float = VISIBILITY_TOLERANCE) -> torch.Tensor:
-    """Which sources see each reference pixel's GT point.
-
-    Args:
-        ref_depth: ``[H, W]`` GT z-depth (0 = invalid).
-        src_depths: ``[S, H_s, W_s]`` the sources' GT z-depths (0 = invalid).
-        ref_K: ``[3, 3]``; src_K ``[S, 3, 3]``; rel_R ``[S, 3, 3]``, rel_t ``[S, 3]`` (``X_src = R X_ref + t``).
-    Returns:
-        ``[S, H, W]`` bool (False wherever the reference GT is invalid).
-    """
-    H, W = ref_depth.shape
-    S, Hs, Ws = src_depths.shape
-    uv = pixel_centers(H, W, dtype=ref_depth.dtype).reshape(1, -1, 2)
-    X = backproject(uv, ref_depth.reshape(1, -1), inverse_3x3(ref_K[None]))  # [1, N, 3]
-    uv_s, z_s = project(transform(X.expand(S, -1, -1), rel_R, rel_t), src_K)  # [S, N, 2], [S, N]
-    inside = (z_s > 0) & (uv_s[..., 0] >= 0) & (uv_s[..., 0] < Ws) & (uv_s[..., 1] >= 0) & (uv_s[..., 1] < Hs)
-    agree = torch.zeros_like(inside)
-    for du, dv in ((-0.5, -0.5), (0.5, -0.5), (-0.5, 0.5), (0.5, 0.5)):  # the 4 source pixels around uv_s
-        grid = to_grid_coords(uv_s + uv_s.new_tensor([du, dv]), Hs, Ws).unsqueeze(1)  # [S, 1, N, 2]
-        seen = F.grid_sample(src_depths[:, None], grid, mode="nearest", padding_mode="border",
-                             align_corners=False)[:, 0, 0]  # [S, N]
-        agree |= (seen > 0) & ((seen - z_s).abs() <= tol * z_s.abs())
-    return (inside & agree).reshape(S, H, W) & (ref_depth > 0)
-
-
 @contextmanager
 def fusion_logits_replaced(model: IBMVS, logits: Callable[[LevelOutput], torch.Tensor]):
     """Within the block, the full-resolution level of ``model.decide`` carries ``logits(full)``
@@ -153,7 +123,7 @@ def breakdown(model, kind: str, seeds: list[int], cfg: AccuracyConfig, iteration
         s = render_scene(kind, seed, cfg)
         gt = s["ref_depth"]
         valid = gt > 0
-        seen = source_visibility(gt, s["src_depths"], s["ref_K"], s["src_K"], s["rel_R"], s["rel_t"])
+        seen = source_visibility(*(x[None] for x in (gt, s["src_depths"], s["ref_K"], s["src_K"], s["rel_R"], s["rel_t"])))[0]
         vis = seen.sum(0)
         tex = torch.bucketize(local_texture(s["ref_image"]), tex_edges[1:-1], right=True)
         inputs = {k: v.to(device) for k, v in s.items() if k != "src_depths"}

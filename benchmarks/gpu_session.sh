@@ -20,7 +20,8 @@
 #             1 % of the lr at STEPS), S2_LR stage 2's lr (default 1e-4); S2_MIN=0 skips stage 2 (stage 3 starts from
 #             stage 1 or carry/init.pt); S3_LR stage 3's lr (default 2e-5), S3_WNET_ONLY=1 trains the W-Net alone
 #             in stage 3 (D-Net frozen: refits the fusion to a D-Net trained further); S3_STEPS stage 3's own
-#             max_steps (default STEPS), e.g. for a cosine that ends within the call
+#             max_steps (default STEPS), e.g. for a cosine that ends within the call; LOSS_PIXELS valid (the
+#             paper's, default) or seen (each source's masks trained only where it sees the GT point; see TrainConfig)
 #   checks    in the background while training: JIT build of the CUDA ops, the GPU tests
 #             (pytest -m gpu), the one-rank NCCL torchrun check (benchmarks/nccl_check.sh; NCCL_CHECK=0 skips)
 #   accuracy  benchmarks/accuracy.py with the weights just trained
@@ -69,7 +70,7 @@ if has train; then
   RUN=/tmp/run
   COMMON="--data synthetic --device cuda --size ${TRAIN_SIZE:-320x256} --steps ${STEPS:-100000} --lr-schedule ${LR_SCHEDULE:-constant} \
           --grad-clip 1.0 --val-scenes ${VAL_SCENES:-6} --val-sources ${VAL_SOURCES:-4} --val-every ${VAL_EVERY:-300} --ckpt-every 100 --no-progress \
-          --log-every 20 --warmup ${WARMUP:-50} --seed ${SEED:-0} ${KINDS:+--kinds $KINDS}"
+          --log-every 20 --warmup ${WARMUP:-50} --seed ${SEED:-0} ${KINDS:+--kinds $KINDS} ${LOSS_PIXELS:+--loss-pixels $LOSS_PIXELS}"
   S1=${S1_MIN:-2.5}; S2=${S2_MIN:-2.2}; S3=${S3_MIN:-1.6}
   R1="--scene-reuse ${S1_REUSE:-${REUSE:-1}}"; R2="--scene-reuse ${S2_REUSE:-${REUSE:-1}}"; R3="--scene-reuse ${S3_REUSE:-${REUSE:-1}}"
   H1="--hypotheses ${S1_HYP:-constant}"; B1="--batch ${S1_BATCH:-4}"; B2="--batch ${S2_BATCH:-4}"; B3="--batch ${S3_BATCH:-2}"

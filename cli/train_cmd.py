@@ -17,7 +17,7 @@ from click.core import ParameterSource
 
 from ibmvs import distributed
 from ibmvs.errors import InputError
-from ibmvs.train.config import STAGE1_HYPOTHESES, TrainConfig
+from ibmvs.train.config import LOSS_PIXELS, STAGE1_HYPOTHESES, TrainConfig
 from ibmvs.train.loop import CONFIG, Trainer
 from ibmvs.train.validation import format_validation
 
@@ -38,7 +38,7 @@ _FIELDS = {
     "grad_clip": "grad_clip",
     "amp": "amp", "log_every": "log_every", "workers": "num_workers", "lr_schedule": "lr_schedule",
     "warmup": "warmup_steps", "scene_reuse": "scene_reuse", "hypotheses": "stage1_hypothesis",
-    "wnet_only": "wnet_only",
+    "wnet_only": "wnet_only", "loss_pixels": "loss_pixels",
 }
 
 
@@ -128,6 +128,9 @@ def resolve_config(ctx: click.Context, params: dict) -> TrainConfig:
               help="Stage 1 hypotheses (default constant, the paper's; near_gt/mixed: ours, see TrainConfig).")
 @click.option("--wnet-only/--joint", default=None,
               help="Stage 3: train the W-Net alone, the D-Net frozen (refits the fusion to a D-Net trained further).")
+@click.option("--loss-pixels", type=click.Choice(LOSS_PIXELS), default=None,
+              help="Pixels each source's masks are trained on: valid (default, the paper's) or seen "
+                   "(synthetic data: only those the source sees; ours, see TrainConfig).")
 @click.option("--features", default=None, help="FPN feature channels F0,F1,F2 of a fresh network (default 32,16,8).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.pass_context

@@ -18,6 +18,7 @@ batch dimensions.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 #: Offsets of the 25 samples of the epipolar 5x5 kernel along the line, in pixels.
 EPIPOLAR_OFFSETS = tuple(range(-12, 13))
@@ -245,3 +246,38 @@ def inverse_depth_range(depth_min, depth_max):
     d_min_inv = 1.0 / depth_min
     d_max_inv = 1.0 / depth_max
     return d_min_inv, d_max_inv, (d_max_inv - d_min_inv) / 2
+
+
+#: Relative depth agreement that counts a source pixel as showing the reference pixel's GT point.
+VISIBILITY_TOLERANCE = 0.01
+
+
+def source_visibility(ref_depth: torch.Tensor, src_depths: torch.Tensor, ref_K: torch.Tensor, src_K: torch.Tensor,
+                      rel_R: torch.Tensor, rel_t: torch.Tensor, tol: float = VISIBILITY_TOLERANCE) -> torch.Tensor:
+    """Which sources see each reference pixel's GT point, from exact GT depths of all views.
+
+    A source sees the point when it projects in front of it and inside its image, and its GT depth
+    at one of the 4 source pixels around the projection agrees with the point's depth within
+    ``tol`` (relative), so that slanted surfaces are not counted as occluded.
+
+    Args:
+        ref_depth: ``[B, H, W]`` GT z-depth (0 = invalid).
+        src_depths: ``[B, S, H_s, W_s]`` the sources' GT z-depths (0 = invalid).
+        ref_K: ``[B, 3, 3]``; src_K ``[B, S, 3, 3]``; rel_R ``[B, S, 3, 3]``, rel_t ``[B, S, 3]`` (``X_src = R X_ref + t``).
+    Returns:
+        ``[B, S, H, W]`` bool (False wherever the reference GT is invalid).
+    """
+    B, H, W = ref_depth.shape
+    S, Hs, Ws = src_depths.shape[1:]
+    uv = pixel_centers(H, W, device=ref_depth.device, dtype=ref_depth.dtype).reshape(1, -1, 2).expand(B, -1, -1)
+    X = backproject(uv, ref_depth.reshape(B, -1), inverse_3x3(ref_K))  # [B, N, 3]
+    X = X.unsqueeze(1).expand(B, S, -1, -1).flatten(0, 1)  # [B S, N, 3]
+    uv_s, z_s = project(transform(X, rel_R.flatten(0, 1), rel_t.flatten(0, 1)), src_K.flatten(0, 1))  # [B S, N, 2], [B S, N]
+    inside = (z_s > 0) & (uv_s[..., 0] >= 0) & (uv_s[..., 0] < Ws) & (uv_s[..., 1] >= 0) & (uv_s[..., 1] < Hs)
+    depths = src_depths.flatten(0, 1).unsqueeze(1).to(z_s.dtype)  # [B S, 1, H_s, W_s]
+    agree = torch.zeros_like(inside)
+    for du, dv in ((-0.5, -0.5), (0.5, -0.5), (-0.5, 0.5), (0.5, 0.5)):  # the 4 source pixels around uv_s
+        grid = to_grid_coords(uv_s + uv_s.new_tensor([du, dv]), Hs, Ws).unsqueeze(1)  # [B S, 1, N, 2]
+        seen = F.grid_sample(depths, grid, mode="nearest", padding_mode="border", align_corners=False)[:, 0, 0]
+        agree |= (seen > 0) & ((seen - z_s).abs() <= tol * z_s.abs())
+    return (inside & agree).reshape(B, S, H, W) & (ref_depth > 0).unsqueeze(1)

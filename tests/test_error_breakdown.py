@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ibmvs.geometry import source_visibility
 from tests.benchmark_script import load_benchmark
 
 
@@ -19,13 +20,17 @@ def _plane_rig(H=24, W=32, f=20.0, z=4.0, b=1.5):
     return ref_depth, src_depths, K, K.expand(2, 3, 3), R, t
 
 
+def _visibility(ref_depth, src_depths, K, src_K, R, t, **kw):
+    """``ibmvs.geometry.source_visibility`` of one unbatched sample: ``[S, H, W]``."""
+    return source_visibility(*(x[None] for x in (ref_depth, src_depths, K, src_K, R, t)), **kw)[0]
+
+
 def test_visibility_of_a_shifted_plane_is_the_closed_form():
     """Pixel centre u maps to u - f b / z in the source: seen by source 0 iff that lies in [0, W);
     source 1 shows a nearer surface everywhere (occluded); invalid reference pixels count 0."""
-    eb = load_benchmark("error_breakdown")
     ref_depth, src_depths, K, src_K, R, t = _plane_rig()
     H, W = ref_depth.shape
-    seen = eb.source_visibility(ref_depth, src_depths, K, src_K, R, t)
+    seen = _visibility(ref_depth, src_depths, K, src_K, R, t)
     assert not seen[1].any()  # the occluder
     count = seen.sum(0)
     u = torch.arange(W, dtype=torch.float64) + 0.5
@@ -34,8 +39,21 @@ def test_visibility_of_a_shifted_plane_is_the_closed_form():
     assert torch.equal(count, expect)
     assert 0 < int(expect.sum()) < H * W  # both outcomes occur
     # within the tolerance the occluder counts as the same surface: 0.8 z agrees at tol 0.21, not at 0.19
-    assert torch.equal(eb.source_visibility(ref_depth, src_depths, K, src_K, R, t, tol=0.21).sum(0), 2 * expect)
-    assert torch.equal(eb.source_visibility(ref_depth, src_depths, K, src_K, R, t, tol=0.19).sum(0), expect)
+    assert torch.equal(_visibility(ref_depth, src_depths, K, src_K, R, t, tol=0.21).sum(0), 2 * expect)
+    assert torch.equal(_visibility(ref_depth, src_depths, K, src_K, R, t, tol=0.19).sum(0), expect)
+
+
+def test_visibility_is_per_sample_in_a_batch():
+    """Batched: each sample's rows equal its own unbatched result (a second sample with the
+    sources swapped and another baseline)."""
+    ref_depth, src_depths, K, src_K, R, t = _plane_rig()
+    t2 = torch.tensor([[-0.5, 0, 0], [-2.5, 0, 0]], dtype=torch.float64)
+    batch = [torch.stack(x) for x in ((ref_depth, ref_depth), (src_depths, src_depths.flip(0)), (K, K), (src_K, src_K),
+                                      (R, R), (t, t2))]
+    got = source_visibility(*batch)
+    assert torch.equal(got[0], _visibility(ref_depth, src_depths, K, src_K, R, t))
+    assert torch.equal(got[1], _visibility(ref_depth, src_depths.flip(0), K, src_K, R, t2))
+    assert not torch.equal(got[0], got[1])
 
 
 def test_local_texture_is_the_window_standard_deviation():

@@ -28,11 +28,14 @@ SYNTHETIC_KINDS = ("object", "room")
 #: Choices of :attr:`TrainConfig.stage1_hypothesis`.
 STAGE1_HYPOTHESES = ("constant", "pixel", "near_gt", "mixed")
 
+#: Choices of :attr:`TrainConfig.loss_pixels`.
+LOSS_PIXELS = ("valid", "seen")
+
 #: Fields that decide the data stream and the optimisation: a resumed run must not change them.
 STREAM_FIELDS = (
     "stage", "data", "kinds", "kind_weights", "width", "height", "batch_size", "num_sources", "src_pool",
     "iterations", "level_weights", "stage1_hypothesis", "fusion", "prob_eps", "lr", "lr_schedule",
-    "warmup_steps", "adam_betas", "grad_clip", "seed", "scene_reuse", "scene_pool", "wnet_only",
+    "warmup_steps", "adam_betas", "grad_clip", "seed", "scene_reuse", "scene_pool", "wnet_only", "loss_pixels",
 )
 
 
@@ -103,6 +106,15 @@ class TrainConfig:
 
     prob_eps: float = 1e-6
     """Masks are clamped to ``[eps, 1 - eps]`` before the logarithms of the BCE."""
+
+    loss_pixels: str = "valid"
+    """The reference pixels on which a source's masks are trained: ``"valid"`` (every pixel with a
+    valid GT depth, the paper) or ``"seen"`` (ours; synthetic data, which has the exact GT depth of
+    every view): only the pixels whose GT point that source sees
+    (:func:`ibmvs.geometry.source_visibility`). Stage 3's W-Net-fused mask keeps every valid pixel.
+    In the room scenes about half the valid pixels of a training pair are hidden from its source
+    (occluded or outside its image), and ``"valid"`` asks the D-Net to decide those from a
+    comparison with another surface."""
 
     lr: float | None = None
     """Adam learning rate (paper: 1e-4, 1e-4, 1e-5 for stages 1, 2, 3)."""
@@ -239,6 +251,10 @@ class TrainConfig:
             bad("level_weights", f"must be three non-negative numbers, got {self.level_weights}")
         if self.stage1_hypothesis not in STAGE1_HYPOTHESES:
             bad("stage1_hypothesis", f"must be one of {', '.join(STAGE1_HYPOTHESES)}, got {self.stage1_hypothesis!r}")
+        if self.loss_pixels not in LOSS_PIXELS:
+            bad("loss_pixels", f"must be one of {', '.join(LOSS_PIXELS)}, got {self.loss_pixels!r}")
+        if self.loss_pixels == "seen" and self.data != "synthetic":
+            bad("loss_pixels", "'seen' needs the GT depth of every view: synthetic data only")
         if self.fusion not in ("wnet", "mean"):
             bad("fusion", f"must be 'wnet' or 'mean', got {self.fusion!r}")
         if self.wnet_only and (self.stage != 3 or self.fusion != "wnet"):

@@ -66,6 +66,15 @@ def ground_truth_pyramid(depth: torch.Tensor) -> GroundTruth:
     return GroundTruth(inv_levels[::-1], valid_levels[::-1])
 
 
+def mask_pyramid(mask: torch.Tensor) -> list[torch.Tensor]:
+    """A full-resolution boolean mask ``[B, M, H, W]`` at quarter, half and full resolution, by the
+    rule of :func:`ground_truth_pyramid`: a level pixel is True only when its whole block is."""
+    levels = [mask.bool()]
+    for _ in range(NUM_LEVELS - 1):
+        levels.append(F.avg_pool2d(levels[-1].float(), 2) > 1.0 - 1e-6)
+    return levels[::-1]
+
+
 def gt_mask(gt_inv_depth: torch.Tensor, inv_depth: torch.Tensor) -> torch.Tensor:
     """Eq. 1: ``B_GT = 1`` where the GT is in front of the hypothesis (``1/d_GT > H``), else 0.
 
@@ -84,21 +93,23 @@ def masked_bce(masks: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, e
     Args:
         masks: ``[B, S, h, w]`` predicted soft decisions in ``[0, 1]``.
         target: ``[B, 1, h, w]`` (or ``[B, S, h, w]``) binary GT masks.
-        valid: ``[B, 1, h, w]`` boolean validity.
+        valid: ``[B, 1, h, w]`` boolean validity, or ``[B, S, h, w]``: one per mask.
         eps: clamp of ``masks`` before the logarithms.
     Returns:
-        ``[B]``: ``sum_s mean_{valid} BCE(masks[:, s], target)`` (0 for a sample without valid pixels).
+        ``[B]``: ``sum_s mean_{valid_s} BCE(masks[:, s], target)`` (a mask without valid pixels adds 0).
     """
-    if masks.dim() != 4 or valid.shape != (masks.shape[0], 1, *masks.shape[-2:]):
-        raise ValueError(f"masks must be [B, S, h, w] and valid [B, 1, h, w], got {tuple(masks.shape)}, {tuple(valid.shape)}")
+    if masks.dim() != 4 or valid.dim() != 4 or valid.shape[0] != masks.shape[0] \
+            or valid.shape[1] not in (1, masks.shape[1]) or valid.shape[-2:] != masks.shape[-2:]:
+        raise ValueError(f"masks must be [B, S, h, w] and valid [B, 1 or S, h, w], got {tuple(masks.shape)}, "
+                         f"{tuple(valid.shape)}")
     dtype = torch.float64 if masks.dtype == torch.float64 else torch.float32
     b = masks.to(dtype).clamp(eps, 1.0 - eps)
     y = target.to(dtype)
     bce = -(y * torch.log(b) + (1.0 - y) * torch.log1p(-b))  # [B, S, h, w]
     v = valid.to(dtype)
-    count = v.flatten(1).sum(1)  # [B]
+    count = v.flatten(2).sum(2)  # [B, 1 or S]
     per_mask = (bce * v).flatten(2).sum(2)  # [B, S]
-    return per_mask.sum(1) / count.clamp(min=1.0)
+    return (per_mask / count.clamp(min=1.0)).sum(1)
 
 
 @dataclass
@@ -115,6 +126,7 @@ def multilevel_loss(
     gt: GroundTruth,
     level_weights=(0.25, 0.5, 1.0),
     eps: float = 1e-6,
+    mask_valid: list[torch.Tensor] | None = None,
 ) -> LossTerms:
     """``L = sum_k lambda_k L_k`` for the masks of one decision (Eq. 4 of the paper).
 
@@ -125,6 +137,8 @@ def multilevel_loss(
         gt: :func:`ground_truth_pyramid` of the reference GT depth.
         level_weights: ``(lambda_0, lambda_1, lambda_2)``.
         eps: BCE clamp.
+        mask_valid: per level ``[B, S, h_l, w_l]`` boolean, the pixels each mask is trained on
+            besides the GT validity (e.g. :func:`mask_pyramid` of the sources' visibility); None: all.
     Returns:
         :class:`LossTerms` (batch means).
     """
@@ -140,6 +154,7 @@ def multilevel_loss(
                 f"{tuple(gt.valid[l].shape)} differ in size"
             )
         target = gt_mask(gt.inv_depth[l], hyp[l])
-        levels.append(masked_bce(masks[l], target, gt.valid[l], eps).mean())
+        valid = gt.valid[l] if mask_valid is None else gt.valid[l] & mask_valid[l]
+        levels.append(masked_bce(masks[l], target, valid, eps).mean())
     total = sum(w * x for w, x in zip(level_weights, levels))
     return LossTerms(total, levels)

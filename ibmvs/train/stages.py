@@ -3,7 +3,8 @@
 A batch is the collated form of the samples of :mod:`ibmvs.data.datasets`:
 ``ref_image [B, 3, H, W]``, ``src_images [B, S, 3, H, W]``, ``ref_K [B, 3, 3]``,
 ``src_K [B, S, 3, 3]``, ``rel_R [B, S, 3, 3]``, ``rel_t [B, S, 3]`` (source from reference),
-``ref_depth [B, H, W]`` (0 = invalid), ``depth_min [B]``, ``depth_max [B]``.
+``ref_depth [B, H, W]`` (0 = invalid), ``depth_min [B]``, ``depth_max [B]``; with the ``"seen"``
+loss pixels also ``src_depths [B, S, H, W]`` (:attr:`TrainConfig.loss_pixels`).
 
 Randomness of a step (``D_rand``, the chosen sources, the iteration ``t``) comes from the
 ``rand`` CPU generator passed in, so that a step is reproducible from its seed (see
@@ -21,10 +22,11 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ibmvs import ops
-from ibmvs.geometry import inverse_depth_range
+from ibmvs.errors import InputError
+from ibmvs.geometry import inverse_depth_range, source_visibility
 from ibmvs.model.network import IBMVS, Features, ViewCameras
 from ibmvs.train.config import TrainConfig
-from ibmvs.train.losses import GroundTruth, LossTerms, ground_truth_pyramid, multilevel_loss
+from ibmvs.train.losses import GroundTruth, LossTerms, ground_truth_pyramid, mask_pyramid, multilevel_loss
 
 BATCH_KEYS = ("ref_image", "src_images", "ref_K", "src_K", "rel_R", "rel_t", "ref_depth", "depth_min", "depth_max")
 
@@ -49,6 +51,8 @@ def check_batch(batch: dict) -> tuple[int, int, int, int]:
         "ref_image": (B, 3, H, W), "src_images": (B, S, 3, H, W), "ref_K": (B, 3, 3), "src_K": (B, S, 3, 3),
         "rel_R": (B, S, 3, 3), "rel_t": (B, S, 3), "ref_depth": (B, H, W), "depth_min": (B,), "depth_max": (B,),
     }
+    if "src_depths" in batch:
+        expected["src_depths"] = (B, S, H, W)
     for k, shape in expected.items():
         if tuple(batch[k].shape) != shape:
             raise ValueError(f"batch[{k!r}] has shape {tuple(batch[k].shape)}, expected {shape}")
@@ -65,7 +69,9 @@ def pick_sources(batch: dict, num: int, rand: torch.Generator) -> dict:
         return batch
     idx = torch.stack([torch.randperm(S, generator=rand)[:num] for _ in range(B)])  # [B, num]
     out = dict(batch)
-    for k in ("src_images", "src_K", "rel_R", "rel_t"):
+    for k in ("src_images", "src_K", "rel_R", "rel_t", "src_depths"):
+        if k not in batch:
+            continue
         x = batch[k]
         i = idx.to(x.device).view(B, num, *([1] * (x.dim() - 2))).expand(B, num, *x.shape[2:])
         out[k] = torch.gather(x, 1, i)
@@ -80,6 +86,19 @@ def _context(model: IBMVS, batch: dict):
     src = Features([x[B:] for x in feats.levels])
     cams = ViewCameras(batch["ref_K"].float(), batch["src_K"].float(), batch["rel_R"].float(), batch["rel_t"].float())
     return model.prepare(ref, src, cams)
+
+
+def seen_pixels(batch: dict, cfg: TrainConfig) -> list[torch.Tensor] | None:
+    """The pixels each source's masks are trained on besides the GT validity, per level
+    (:func:`~ibmvs.train.losses.mask_pyramid` of ``[B, S, H, W]``): with ``cfg.loss_pixels ==
+    "seen"`` those whose GT point the source sees; None (every valid pixel) with ``"valid"``."""
+    if cfg.loss_pixels == "valid":
+        return None
+    if "src_depths" not in batch:
+        raise InputError("loss pixels 'seen': the batch has no src_depths (synthetic data with src_depths=True)")
+    with torch.autocast(batch["ref_depth"].device.type, enabled=False):  # projections in float32, not bfloat16
+        seen = source_visibility(*(batch[k].float() for k in ("ref_depth", "src_depths", "ref_K", "src_K", "rel_R", "rel_t")))
+    return mask_pyramid(seen)
 
 
 def _uniform(rand: torch.Generator, shape, device) -> torch.Tensor:
@@ -101,7 +120,7 @@ def stage1_loss(model: IBMVS, batch: dict, cfg: TrainConfig, rand: torch.Generat
     ctx = _context(model, batch)
     hyp = stage1_hypotheses(batch, gt, cfg, rand)
     levels = model.decide(ctx, hyp, weights=False)  # (the W-Nets are frozen and unused here)
-    terms = multilevel_loss([lv.masks for lv in levels], hyp, gt, cfg.level_weights, cfg.prob_eps)
+    terms = multilevel_loss([lv.masks for lv in levels], hyp, gt, cfg.level_weights, cfg.prob_eps, seen_pixels(batch, cfg))
     return StageLoss(terms.total, terms.levels)
 
 
@@ -152,10 +171,11 @@ def stage2_loss(model: IBMVS, batch: dict, cfg: TrainConfig, rand: torch.Generat
     ctx = _context(model, batch)
     D_min, D_max, R = inverse_depth_range(batch["depth_min"].float(), batch["depth_max"].float())
     hyp = ((D_max + D_min) / 2).view(-1, 1, 1, 1).expand(B, 1, H, W).contiguous()  # H^0
+    seen = seen_pixels(batch, cfg)
     acc, per_iteration = None, []
     for t in range(cfg.iterations):
         levels = model.decide(ctx, hyp, weights=False)  # B^t at all levels (no W-Net: unused, frozen)
-        terms = multilevel_loss([lv.masks for lv in levels], hyp, gt, cfg.level_weights, cfg.prob_eps)  # L^t
+        terms = multilevel_loss([lv.masks for lv in levels], hyp, gt, cfg.level_weights, cfg.prob_eps, seen)  # L^t
         acc = _accumulate(acc, terms)
         per_iteration.append(terms.total.detach())
         step = R / 2 ** (t + 1)  # ΔR^t (negative)
@@ -190,7 +210,10 @@ def stage3_loss(model: IBMVS, batch: dict, cfg: TrainConfig, rand: torch.Generat
     hyp = hyp.detach()
     levels = model.decide(ctx, hyp)
     masks = [torch.cat([lv.masks, ops.fuse_masks(lv.masks, lv.weights_logit, cfg.fusion)], 1) for lv in levels]
-    terms = multilevel_loss(masks, hyp, gt, cfg.level_weights, cfg.prob_eps)
+    seen = seen_pixels(batch, cfg)
+    if seen is not None:  # the fused mask: every valid pixel
+        seen = [torch.cat([v, torch.ones_like(v[:, :1])], 1) for v in seen]
+    terms = multilevel_loss(masks, hyp, gt, cfg.level_weights, cfg.prob_eps, seen)
     return StageLoss(terms.total, terms.levels, {"t": t_loss})
 
 

@@ -9,6 +9,9 @@ A sample is a dict of float32 tensors (one reference view, ``S`` sources), the k
 * ``ref_depth [H, W]``: GT z-depth of the reference, 0 where invalid;
 * ``depth_min``, ``depth_max``: 0-dim tensors, the depth range the network searches.
 
+Synthetic samples made with ``src_depths=True`` also hold ``src_depths [S, H, W]``, the sources'
+GT z-depths (0 = invalid), for the ``"seen"`` loss pixels of :class:`ibmvs.train.TrainConfig`.
+
 Synthetic seeds: the held-out validation scenes use seeds ``0 .. 999`` (:data:`VALIDATION_SEEDS`);
 training scenes use ``10^6 + seed * 10^9 + index`` and so never overlap them.
 """

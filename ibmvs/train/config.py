@@ -112,9 +112,10 @@ class TrainConfig:
     valid GT depth, the paper) or ``"seen"`` (ours; synthetic data, which has the exact GT depth of
     every view): only the pixels whose GT point that source sees
     (:func:`ibmvs.geometry.source_visibility`). Stage 3's W-Net-fused mask keeps every valid pixel.
-    In the room scenes about half the valid pixels of a training pair are hidden from its source
-    (occluded or outside its image), and ``"valid"`` asks the D-Net to decide those from a
-    comparison with another surface."""
+    In the room scenes more than half the valid pixels of a training pair are hidden from its
+    source (occluded or outside its image; ``benchmarks/pair_visibility.py``), and ``"valid"`` asks
+    the D-Net to decide those from a comparison with another surface. Measured at 640x480,
+    ``"seen"`` made the rooms worse (benchmarks/README.md): the paper's ``"valid"`` stays the default."""
 
     lr: float | None = None
     """Adam learning rate (paper: 1e-4, 1e-4, 1e-5 for stages 1, 2, 3)."""

@@ -96,8 +96,8 @@ def seen_pixels(batch: dict, cfg: TrainConfig) -> list[torch.Tensor] | None:
         return None
     if "src_depths" not in batch:
         raise InputError("loss pixels 'seen': the batch has no src_depths (synthetic data with src_depths=True)")
-    with torch.autocast(batch["ref_depth"].device.type, enabled=False):  # projections in float32, not bfloat16
-        seen = source_visibility(*(batch[k].float() for k in ("ref_depth", "src_depths", "ref_K", "src_K", "rel_R", "rel_t")))
+    with torch.autocast(batch["ref_depth"].device.type, enabled=False):  # projections in the batch's dtype, not bfloat16
+        seen = source_visibility(*(batch[k] for k in ("ref_depth", "src_depths", "ref_K", "src_K", "rel_R", "rel_t")))
     return mask_pyramid(seen)
 
 

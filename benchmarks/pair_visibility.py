@@ -13,7 +13,6 @@ from __future__ import annotations
 import sys
 
 import click
-import torch
 
 from ibmvs.data.datasets.synthetic_stream import synthetic_sample, synthetic_seed
 from ibmvs.geometry import source_visibility
@@ -28,7 +27,7 @@ def seen_share(kind: str, scene_seed: int, width: int, height: int) -> float:
 
 @click.command()
 @click.option("--scenes", type=click.IntRange(min=1), default=12, show_default=True, help="Scenes per kind.")
-@click.option("--size", default="320x240", show_default=True, help="WxH (multiples of 16).")
+@click.option("--size", default="320x240", show_default=True, help="WxH of the rendered views.")
 @click.option("--seed", type=click.IntRange(min=0), default=63, show_default=True, help="Training stream seed.")
 @click.option("--out", type=click.Path(dir_okay=False), default=None, help="Also write the result as JSON.")
 def main(scenes, size, seed, out):

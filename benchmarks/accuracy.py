@@ -55,6 +55,7 @@ from ibmvs.eval.depth import depth_metrics
 from ibmvs.geometry import scale_intrinsics
 from ibmvs.io import atomic_write_text, strict_json
 from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, ViewCameras, estimate_depth, load_model
+from ibmvs.model.coarse_start import parse_coarse_start
 
 REPO = Path(__file__).resolve().parents[1]
 KIND_SEED_OFFSET = {"object": 0, "room": 50_000}
@@ -90,6 +91,10 @@ class AccuracyConfig:
 
     iterations: tuple[int, ...] = (8, 9)
     """Iteration counts T reported for the network."""
+
+    coarse_start: tuple[tuple[int, int], ...] = ()
+    """The network's first iterations on downscaled images (``--coarse-start 2:3``,
+    :mod:`ibmvs.model.coarse_start`); ``()`` is the paper's algorithm."""
 
     seed_base: int = 900_000
     """Scene i of a kind has seed ``seed_base + {object: 0, room: 50000}[kind] + i``."""
@@ -133,6 +138,8 @@ class AccuracyConfig:
             raise InputError(f"--num-src: must be >= 1, got {self.num_src}")
         if not self.iterations or min(self.iterations) < 1:
             raise InputError(f"--iterations: must be positive, got {list(self.iterations)}")
+        if sum(n for _, n in self.coarse_start) >= min(self.iterations):
+            raise InputError(f"--coarse-start: fewer iterations than T = {min(self.iterations)} are needed")
         if self.planes < 2 or self.window < 1 or self.window % 2 == 0:
             raise InputError(f"--planes >= 2 and an odd --window are required, got {self.planes}, {self.window}")
         if self.motorcycle_downscale < 1:
@@ -177,20 +184,21 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def run_network(model: IBMVS, s: dict, iterations: tuple[int, ...], device: torch.device) -> tuple[dict, float]:
+def run_network(model: IBMVS, s: dict, iterations: tuple[int, ...], device: torch.device,
+                coarse_start: tuple[tuple[int, int], ...] = ()) -> tuple[dict, float]:
     """``({T: depth [H, W] numpy}, seconds)`` for every requested T, from one run of max(T)."""
     T = max(iterations)
     cams = ViewCameras(s["ref_K"][None], s["src_K"][None], s["rel_R"][None], s["rel_t"][None])
     _sync(device)
     t0 = time.perf_counter()
     out = estimate_depth(model, s["ref_image"][None], s["src_images"][None], cams, s["depth_min"].reshape(1),
-                         s["depth_max"].reshape(1), T, return_history=min(iterations) < T)
+                         s["depth_max"].reshape(1), T, return_history=min(iterations) < T, coarse_start=coarse_start)
     _sync(device)
     seconds = time.perf_counter() - t0
     H, W = s["ref_image"].shape[-2:]
-    depths = {}
+    depths, history = {}, {h.t: h for h in out.history}
     for it in iterations:
-        d = out.depth[0, 0] if it == T else 1.0 / out.history[it].inv_depth[0, 0, :H, :W]
+        d = out.depth[0, 0] if it == T else 1.0 / history[it].inv_depth[0, 0, :H, :W]
         depths[it] = d.float().cpu().numpy()
     return depths, seconds
 
@@ -367,7 +375,7 @@ def run(cfg: AccuracyConfig, command: str = "") -> dict:
             entry = {"data": data, "seed": seed, "size": list(gt.shape[::-1]), "num_src": int(s["src_images"].shape[0]),
                      "valid_share": float((gt > 0).mean()),
                      "depth_range": [float(s["depth_min"]), float(s["depth_max"])], "data_s": render_s, "methods": {}}
-            depths, net_s = run_network(model, s, cfg.iterations, device)
+            depths, net_s = run_network(model, s, cfg.iterations, device, cfg.coarse_start)
             for it, d in depths.items():
                 entry["methods"][f"ibmvs T={it}"] = col.add(data, f"ibmvs T={it}", d, gt, net_s)
             ps, ps_s = run_plane_sweep(s, cfg, device)
@@ -404,7 +412,9 @@ def run(cfg: AccuracyConfig, command: str = "") -> dict:
 @click.option("--no-motorcycle", is_flag=True, help="Skip the Middlebury motorcycle pair.")
 @click.option("--tag", default=None, help="Result name: benchmarks/results/accuracy_<tag>.json.")
 @click.option("--out-dir", default=AccuracyConfig.out_dir, show_default=True, help="Folder of the result file.")
-def main(weights, device, scenes, max_minutes, quick, planes, kinds, no_motorcycle, tag, out_dir):
+@click.option("--coarse-start", default="", show_default=True,
+              help="FACTOR:ITERATIONS[,...]: the network's first iterations on downscaled images ('' = the paper's).")
+def main(weights, device, scenes, max_minutes, quick, planes, kinds, no_motorcycle, tag, out_dir, coarse_start):
     """Accuracy of IB-MVS vs. a plane-sweep baseline on held-out synthetic scenes and the Middlebury motorcycle."""
     keep_freed_host_memory()  # as the ibmvs command (matters on the CPU)
     cfg = AccuracyConfig(weights=weights, device=device, max_minutes=max_minutes, quick=quick, tag=tag, out_dir=out_dir,
@@ -416,6 +426,7 @@ def main(weights, device, scenes, max_minutes, quick, planes, kinds, no_motorcyc
     if planes is not None:
         cfg.planes = planes
     try:
+        cfg.coarse_start = parse_coarse_start(coarse_start)
         report = run(cfg, command=" ".join(shlex.quote(a) for a in ["python", "benchmarks/accuracy.py"] + sys.argv[1:]))
     except IbmvsError as exc:
         click.echo(f"error: {exc}", err=True)

@@ -10,6 +10,7 @@ import torch
 from ibmvs import ops
 from ibmvs.geometry import epipolar_sample_points, relative_pose
 from ibmvs.model import IBMVS, LevelOutput, ModelConfig, ViewCameras, estimate_depth, load_model, save_checkpoint
+from ibmvs.model.network import Features
 from ibmvs.ops import _torch_impl
 
 
@@ -572,3 +573,67 @@ def test_average_weights_script_writes_a_loadable_mean_and_fails_in_one_line(tmp
     res = CliRunner().invoke(script.main, [str(tmp_path / "bad.pt"), str(tmp_path / "m0.pt"), str(tmp_path / "m1.pt"),
                                            "--weights", "0.3,0.3"])
     assert res.exit_code == 2 and "summing to 1" in res.output and not (tmp_path / "bad.pt").exists()
+
+
+# ----------------------------------------------------------------------------------- spans of iterations
+def _encoded_rig(seed=3, S=2, H=32, W=48):
+    torch.manual_seed(seed)
+    model = IBMVS().eval()
+    K, ref, srcs = small_rig(S, H, W)
+    cams = rig_cameras(K, ref, srcs)
+    feats = model.encode(torch.cat([torch.rand(1, 3, H, W), torch.rand(S, 3, H, W)], 0))
+    ref_f, src_f = Features([x[:1] for x in feats.levels]), Features([x[1:] for x in feats.levels])
+    return model, ref_f, src_f, cams, torch.tensor([1.0]), torch.tensor([4.0])
+
+
+@pytest.mark.parametrize("k", [1, 3, 4])  # 3 and 4 put the split before / inside the last two iterations
+@torch.inference_mode()
+def test_iteration_spans_reproduce_the_whole_run(one_cpu_thread, k):
+    model, ref, src, cams, d_min, d_max = _encoded_rig()
+    T = 5
+    whole = model.infer(ref, src, cams, d_min, d_max, T, return_history=True)
+    first = model.infer(ref, src, cams, d_min, d_max, T, return_history=True, stop=k)
+    rest = model.infer(ref, src, cams, d_min, d_max, T, return_history=True, start=k, init=first.inv_depth)
+    assert len(first.history) == k and len(rest.history) == T - k
+    torch.testing.assert_close(rest.inv_depth, whole.inv_depth, rtol=0, atol=0)
+    torch.testing.assert_close(rest.depth, whole.depth, rtol=0, atol=0)
+    torch.testing.assert_close(first.confidence + rest.confidence, whole.confidence, rtol=1e-6, atol=1e-6)
+    # the hypothesis after k iterations of the whole run is where the second span started from
+    assert not torch.equal(first.inv_depth, whole.inv_depth)
+
+
+@torch.inference_mode()
+def test_a_span_moves_from_its_own_start_hypothesis():
+    model, ref, src, cams, d_min, d_max = _encoded_rig()
+    T, k = 5, 2
+    first = model.infer(ref, src, cams, d_min, d_max, T, stop=k)
+    other = torch.full_like(first.inv_depth, 0.5)  # 1 / 2: inside [1/4, 1]
+    rest = model.infer(ref, src, cams, d_min, d_max, T, start=k, init=other)
+    # steps R / 2^(t+1) for t >= k: at most R / 2^k in total, from the given start
+    R = 1 / 4 - 1.0
+    assert (rest.inv_depth - other).abs().max() <= abs(R) / 2 ** k + 1e-6
+    assert not torch.allclose(rest.inv_depth, model.infer(ref, src, cams, d_min, d_max, T).inv_depth)
+
+
+def test_graph_path_passes_the_span_through(monkeypatch):
+    """With CUDA graphs on, the span and the start hypothesis reach the recorded function and its key."""
+    from ibmvs.model import network
+
+    model, ref, src, cams, d_min, d_max = _encoded_rig()
+    calls = []
+
+    class Recorder:
+        def run(self, fn, inputs, extra=()):
+            calls.append(extra)
+            return fn(*inputs)
+
+    monkeypatch.setattr(network, "graphs_supported", lambda x: True)
+    model.cuda_graphs, model._graphs = True, Recorder()
+    with torch.inference_mode():
+        first = model.infer(ref, src, cams, d_min, d_max, 5, stop=2)
+        rest = model.infer(ref, src, cams, d_min, d_max, 5, start=2, init=first.inv_depth)
+        model.cuda_graphs = False
+        eager = model.infer(ref, src, cams, d_min, d_max, 5, start=2, init=first.inv_depth)
+    assert [c[:4] for c in calls] == [(5, 0, 2, True), (5, 2, 5, False)]
+    torch.testing.assert_close(rest.inv_depth, eager.inv_depth, rtol=0, atol=0)
+    torch.testing.assert_close(rest.confidence, eager.confidence, rtol=0, atol=0)

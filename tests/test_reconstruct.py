@@ -385,3 +385,59 @@ def test_memory_estimate_lowers_the_resolution_or_stops(tiny_scene, random_weigh
     code, log = run_cli(args + ["--max-size", "96"])
     assert code == 2 and "lower --max-size" in log
     assert not (tmp_path / "explicit").exists()
+
+
+# --------------------------------------------------------------------------- coarse start
+def test_depth_stage_coarse_start_is_estimate_depths():
+    """DepthEstimator with --coarse-start (full-size features from its cache) gives what
+    estimate_depth with the same schedule gives on the same images and cameras."""
+    from ibmvs.geometry import intrinsic_matrix, relative_pose
+    from ibmvs.model import ViewCameras, estimate_depth
+    from ibmvs.reconstruct.depth_stage import DepthEstimator
+    from ibmvs.reconstruct.views import WorkView
+
+    W, H, S, T, schedule = 80, 56, 2, 4, ((2, 2),)  # not multiples of 32: both pad to 96x64
+    K = intrinsic_matrix(0.8 * W, 0.8 * W, W / 2, H / 2).numpy()
+    views = [WorkView(f"v{i}", Path("unused"), (W, H), (W, H), K, np.eye(3), np.array([0.1 * i, 0, 0]))
+             for i in range(S + 1)]
+    torch.manual_seed(0)
+    model = IBMVS(ModelConfig(features=(8, 4, 2))).eval()
+    est = DepthEstimator(model, views, torch.device("cpu"), "float32", cache_size=S + 1, coarse_start=schedule)
+    est.images = {i: torch.rand(3, H, W) for i in range(S + 1)}
+    depth, conf = est.estimate(0, [1, 2], (1.0, 10.0), T)
+    R, t = relative_pose(torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64),
+                         torch.eye(3, dtype=torch.float64).expand(S, 3, 3),
+                         torch.tensor(np.stack([views[s].t for s in (1, 2)])))
+    Kt = torch.tensor(K, dtype=torch.float32)
+    cams = ViewCameras(Kt[None], Kt.expand(1, S, 3, 3), R[None].float(), t[None].float())
+    ref = estimate_depth(model, est.images[0][None], torch.stack([est.images[1], est.images[2]])[None], cams,
+                         torch.tensor([1.0]), torch.tensor([10.0]), T, coarse_start=schedule)
+    np.testing.assert_allclose(depth, ref.depth[0, 0].numpy(), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(conf, ref.confidence[0, 0].numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_reconstruct_with_coarse_start(tiny_scene, random_weights, tmp_path):
+    out = tmp_path / "cloud.ply"
+    code, log = run_cli(reconstruct_args(tiny_scene, out, random_weights, "--coarse-start", "2:2", "--min-views", "1"))
+    assert code == 0, log
+    depth_maps = sorted((tmp_path / "cloud_workspace" / "stereo" / "depth_maps").glob("*.photometric.bin"))
+    coarse = {p.name: read_dense_map(p) for p in depth_maps}
+    # --resume without --coarse-start recomputes every view (the settings differ), and differently
+    code, log = run_cli(reconstruct_args(tiny_scene, out, random_weights, "--min-views", "1", "--resume"))
+    assert code == 0, log
+    plain = {p.name: read_dense_map(p) for p in depth_maps}
+    assert len(coarse) == 5 and all(not np.array_equal(coarse[n], plain[n]) for n in coarse)
+    assert all(coarse[n].shape == plain[n].shape and (coarse[n] > 0).all() for n in coarse)
+
+
+@pytest.mark.parametrize("value,needle", [("3:1", "factor must be 2, 4 or 8"), ("2:4", "at least one of the 4"),
+                                          ("2:x", "FACTOR:ITERATIONS")])
+def test_bad_coarse_start_is_one_line_error(tiny_scene, random_weights, tmp_path, value, needle):
+    out = tmp_path / "result" / "cloud.ply"
+    proc = subprocess.run([sys.executable, "-m", "ibmvs_cli",
+                           *reconstruct_args(tiny_scene, out, random_weights, "--coarse-start", value)],
+                          capture_output=True, text=True, timeout=300)
+    lines = [l for l in proc.stderr.splitlines() if l.strip()]
+    assert proc.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: --coarse-start") \
+        and needle in lines[0], proc.stderr
+    assert not (tmp_path / "result").exists()

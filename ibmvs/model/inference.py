@@ -4,6 +4,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from ibmvs.model.coarse_start import Schedule, coarse_start_infer, schedule_multiple
 from ibmvs.model.network import IBMVS, DepthOutput, Features, ViewCameras
 
 
@@ -66,7 +67,7 @@ def use_compile(device: torch.device) -> bool:
 @torch.inference_mode()
 def estimate_depth(model: IBMVS, ref_image: torch.Tensor, src_images: torch.Tensor, cams: ViewCameras,
                    depth_min: torch.Tensor, depth_max: torch.Tensor, iterations: int | None = None,
-                   return_history: bool = False) -> DepthOutput:
+                   return_history: bool = False, coarse_start: Schedule = ()) -> DepthOutput:
     """Depth of references of any size.
 
     Args:
@@ -74,16 +75,21 @@ def estimate_depth(model: IBMVS, ref_image: torch.Tensor, src_images: torch.Tens
         src_images: ``[B, S, 3, Hs, Ws]`` (all sources of one size; pad beforehand otherwise).
         cams: cameras at the images' own grids (unchanged by the padding done here).
         depth_min, depth_max: ``[B]``.
+        coarse_start: the first iterations on downscaled images (:mod:`ibmvs.model.coarse_start`);
+            ``()``, the default, is the paper's algorithm.
     Returns:
         :class:`DepthOutput` cropped back to ``[B, 1, H, W]`` (history tensors stay padded).
     """
     H, W = ref_image.shape[-2:]
-    stride = model.cfg.stride
+    stride = model.cfg.stride * schedule_multiple(coarse_start)
     Hp = -(-max(H, src_images.shape[-2]) // stride) * stride
     Wp = -(-max(W, src_images.shape[-1]) // stride) * stride
     ref = pad_to_multiple(ref_image, stride, (Hp, Wp))
     src = pad_to_multiple(src_images, stride, (Hp, Wp))
-    out = model(ref, src, cams, depth_min, depth_max, iterations, return_history)
+    if coarse_start:
+        out = coarse_start_infer(model, ref, src, cams, depth_min, depth_max, iterations, coarse_start, return_history)
+    else:
+        out = model(ref, src, cams, depth_min, depth_max, iterations, return_history)
     out.depth = out.depth[..., :H, :W]
     out.inv_depth = out.inv_depth[..., :H, :W]
     out.confidence = out.confidence[..., :H, :W]

@@ -242,35 +242,54 @@ class IBMVS(nn.Module):
 
     # ------------------------------------------------------------------ the algorithm
     def infer(self, ref: Features, src: Features, cams: ViewCameras, depth_min: torch.Tensor,
-              depth_max: torch.Tensor, iterations: int | None = None, return_history: bool = False) -> DepthOutput:
+              depth_max: torch.Tensor, iterations: int | None = None, return_history: bool = False,
+              start: int = 0, stop: int | None = None, init: torch.Tensor | None = None) -> DepthOutput:
         """Iterative depth inference (Sec. 3.2, :meth:`iterate`). ``depth_min, depth_max``: ``[B]``.
+
+        ``start``, ``stop``, ``init``: only the iterations ``start <= t < stop`` of the ``T``
+        (default all) from the hypothesis ``init [B, 1, H, W]`` (default ``H^0``); see :meth:`iterate`.
 
         With :attr:`cuda_graphs` set, no gradient and no history asked, a CUDA view runs as a
         replay of a captured graph from the second view of its size on (:mod:`ibmvs.model.cuda_graph`).
         """
         T = iterations or self.cfg.iterations
+        stop = T if stop is None else stop
         if not (self.cuda_graphs and not return_history and not torch.is_grad_enabled()
                 and graphs_supported(depth_min)):
-            return self.iterate(ref, src, cams, depth_min, depth_max, T, return_history)
+            return self.iterate(ref, src, cams, depth_min, depth_max, T, return_history, start, stop, init)
         inputs = [*ref.levels, *src.levels, cams.K_ref, cams.K_src, cams.R, cams.t, depth_min, depth_max]
+        if init is not None:
+            inputs.append(init)
 
         def run(*x):
             n = NUM_LEVELS
             out = self.iterate(Features(list(x[:n])), Features(list(x[n:2 * n])), ViewCameras(*x[2 * n:2 * n + 4]),
-                               x[-2], x[-1], T)
+                               x[2 * n + 4], x[2 * n + 5], T, start=start, stop=stop,
+                               init=x[2 * n + 6] if init is not None else None)
             return out.depth, out.inv_depth, out.confidence
 
-        settings = (T, self.source_chunk, ops.resolved_backend(), ops.kernel_switches(), self.training)
+        settings = (T, start, stop, init is None, self.source_chunk, ops.resolved_backend(), ops.kernel_switches(),
+                    self.training)
         return DepthOutput(*self._graphs.run(run, inputs, settings))
 
     def iterate(self, ref: Features, src: Features, cams: ViewCameras, depth_min: torch.Tensor,
-                depth_max: torch.Tensor, T: int, return_history: bool = False) -> DepthOutput:
-        """The ``T`` iterations of Sec. 3.2, eagerly (see :meth:`infer`)."""
+                depth_max: torch.Tensor, T: int, return_history: bool = False, start: int = 0,
+                stop: int | None = None, init: torch.Tensor | None = None) -> DepthOutput:
+        """The ``T`` iterations of Sec. 3.2, eagerly (see :meth:`infer`).
+
+        ``start``, ``stop``, ``init``: run only the iterations ``start <= t < stop`` (steps
+        ``R / 2^(t+1)``) from ``init [B, 1, H, W]`` (the hypothesis after ``start`` iterations)
+        instead of ``H^0``; the confidence is then these iterations' share of the ``T``-iteration
+        confidence, so that those of consecutive spans add up. The defaults are the paper's algorithm.
+        """
         ctx = self.prepare(ref, src, cams)
         D_min, D_max, R = inverse_depth_range(depth_min.float(), depth_max.float())  # R < 0
-        H = ((D_max + D_min) / 2).view(-1, 1, 1, 1).expand(ctx.B, 1, *ctx.size).contiguous()  # H^0
+        if init is None:
+            H = ((D_max + D_min) / 2).view(-1, 1, 1, 1).expand(ctx.B, 1, *ctx.size).contiguous()  # H^0
+        else:
+            H = init.float().contiguous()
         history, confidence = [], torch.zeros_like(H)
-        for t in range(T):
+        for t in range(start, T if stop is None else stop):
             levels = self.decide(ctx, H)  # B_s^t, w_s^t at all levels
             full = levels[-1]  # the full-resolution level drives the update
             if t < max(T - 2, 1):

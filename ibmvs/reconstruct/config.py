@@ -30,6 +30,9 @@ class ReconstructConfig:
     """Source views per reference (top by the view-selection score)."""
     iters: int = 9
     """IB-MVS iterations T."""
+    coarse_start: tuple[tuple[int, int], ...] = ()
+    """The first iterations on downscaled images (:mod:`ibmvs.model.coarse_start`, ``--coarse-start 2:3``:
+    three at half size); ``()``, the default, is the paper's algorithm."""
     depth_range: tuple[float, float] | None = None
     """Override of every view's depth range (MIN, MAX); default from the sparse points."""
     device: str = "auto"
@@ -70,6 +73,8 @@ class ReconstructConfig:
             raise InputError(f"--num-src must be >= 1, got {self.num_src}")
         if self.iters < 1:
             raise InputError(f"--iters must be >= 1, got {self.iters}")
+        if sum(n for _, n in self.coarse_start) >= self.iters:
+            raise InputError(f"--coarse-start must leave at least one of the {self.iters} iterations at full size")
         if self.max_size is not None and self.max_size < 32:
             raise InputError(f"--max-size must be >= 32 pixels, got {self.max_size}")
         if self.dtype not in ("auto", "float32", "bfloat16"):

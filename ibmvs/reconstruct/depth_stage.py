@@ -9,6 +9,7 @@ import torch
 
 from ibmvs.geometry import relative_pose
 from ibmvs.model import IBMVS, Features, ViewCameras, auto_source_chunk, pad_to_multiple, use_channels_last
+from ibmvs.model.coarse_start import Schedule, coarse_start_infer, schedule_multiple
 from ibmvs.reconstruct.views import WorkView
 
 #: Peak bytes per (padded) pixel and source view of one view's inference (for the sources that
@@ -52,10 +53,12 @@ def available_bytes(device: torch.device) -> int:
 class DepthEstimator:
     """Runs IB-MVS per reference view; each image's FPN features are computed once (LRU cache)."""
 
-    def __init__(self, model: IBMVS, views: list[WorkView], device: torch.device, dtype: str, cache_size: int):
+    def __init__(self, model: IBMVS, views: list[WorkView], device: torch.device, dtype: str, cache_size: int,
+                 coarse_start: Schedule = ()):
         self.model, self.views, self.device = model, views, device
+        self.coarse_start = tuple(coarse_start)  # the first iterations on downscaled images
         self.autocast_dtype = torch.bfloat16 if dtype == "bfloat16" else None
-        stride = model.cfg.stride
+        stride = model.cfg.stride * schedule_multiple(self.coarse_start)
         self.padded = (max(-(-v.size[1] // stride) * stride for v in views),
                        max(-(-v.size[0] // stride) * stride for v in views))
         self.memory_format = torch.channels_last if use_channels_last(device) else torch.contiguous_format
@@ -75,14 +78,17 @@ class DepthEstimator:
             self.images[i] = self.views[i].load()
         return self.images[i]
 
+    def padded_image(self, i: int) -> torch.Tensor:
+        """``[1, 3, Hp, Wp]`` image of view ``i``, zero-padded to the common grid, on the device."""
+        img = pad_to_multiple(self.image(i)[None], self.model.cfg.stride, self.padded).to(self.device)
+        return img.contiguous(memory_format=self.memory_format)
+
     def features(self, i: int) -> Features:
         if i in self.cache:
             self.cache.move_to_end(i)
             return self.cache[i]
-        img = pad_to_multiple(self.image(i)[None], self.model.cfg.stride, self.padded).to(self.device)
-        img = img.contiguous(memory_format=self.memory_format)
         with torch.inference_mode(), self._autocast():
-            feats = self.model.encode(img)
+            feats = self.model.encode(self.padded_image(i))
         self.cache[i] = feats
         while len(self.cache) > self.cache_size:
             self.cache.popitem(last=False)
@@ -104,9 +110,14 @@ class DepthEstimator:
         ref_f = self.features(ref)
         src_f = Features.cat([self.features(s) for s in sources])
         self.model.source_chunk = auto_source_chunk(*self.padded, len(sources))
+        d_min, d_max = torch.tensor([depth_range[0]], device=dev), torch.tensor([depth_range[1]], device=dev)
         with self._autocast():
-            out = self.model.infer(ref_f, src_f, cams, torch.tensor([depth_range[0]], device=dev),
-                                   torch.tensor([depth_range[1]], device=dev), iters)
+            if self.coarse_start:  # the coarse passes encode their downscaled images; the full one uses the cache
+                src_images = torch.cat([self.padded_image(s) for s in sources])[None]
+                out = coarse_start_infer(self.model, self.padded_image(ref), src_images, cams, d_min, d_max, iters,
+                                         self.coarse_start, full_features=(ref_f, src_f))
+            else:
+                out = self.model.infer(ref_f, src_f, cams, d_min, d_max, iters)
         W, H = v.size
         depth = out.depth[0, 0, :H, :W].float().cpu().numpy()
         conf = out.confidence[0, 0, :H, :W].float().cpu().numpy()

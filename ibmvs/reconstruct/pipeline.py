@@ -237,7 +237,7 @@ def _prepare_views(cfg: ReconstructConfig, dctx: distributed.DistContext, inp: _
     with dctx.guard("preparing the working views", record):  # ... that the other ranks then reuse
         if not dctx.is_main:
             views = make_work_views(inp.scene, ws.root, max_size)
-    estimator = DepthEstimator(inp.model, views, inp.device, cfg.dtype, cfg.feature_cache)
+    estimator = DepthEstimator(inp.model, views, inp.device, cfg.dtype, cfg.feature_cache, cfg.coarse_start)
     with dctx.guard("writing the workspace", record):
         part = dctx.shard(range(len(views)))  # the depth-map-resolution images, in blocks over the ranks
         ws.write_images([views[i] for i in part], lambda k: estimator.image(part[k]))
@@ -259,7 +259,8 @@ def _estimate_depths(cfg: ReconstructConfig, dctx: distributed.DistContext, inp:
     views, plan = work.views, inp.plan
     weights_id = _file_digest(inp.weights)
     d_ranges = [tuple(float(x) for x in plan.depth.ranges[i]) for i in range(len(views))]
-    keys = [{"weights": weights_id, "iters": cfg.iters, "sources": [views[s].name for s in plan.sources[i]],
+    coarse = {"coarse_start": [list(x) for x in cfg.coarse_start]} if cfg.coarse_start else {}  # old keys stay valid
+    keys = [{"weights": weights_id, "iters": cfg.iters, **coarse, "sources": [views[s].name for s in plan.sources[i]],
              "depth_range": list(d_ranges[i]), "size": list(v.size), "dtype": cfg.dtype,
              "K": np.round(v.K, 9).tolist()} for i, v in enumerate(views)]
     done = [i for i in dctx.shard(range(len(views))) if cfg.resume and work.ws.view_done(views[i].name, keys[i])]

@@ -1,0 +1,87 @@
+"""Coarse start: the first IB-MVS iterations on downscaled images, the rest at full size.
+
+Not part of the paper. A schedule ``((2, 3),)`` runs iterations ``0 .. 2`` of the ``T`` on the
+images area-averaged to half size (intrinsics scaled alike), upsamples the hypothesis bilinearly and
+runs iterations ``3 .. T-1`` at full size from it; ``((4, 1), (2, 3))`` runs one at quarter size
+first. The step sizes ``R / 2^(t+1)`` are those of the whole run, so the empty schedule is the
+paper's algorithm. The motivation and the measurements are in benchmarks/README.md (the shipped
+weights' first decisions lose more room pixels at 640x480 than at 320x240).
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn.functional as F
+
+from ibmvs.errors import InputError
+from ibmvs.geometry import scale_intrinsics
+from ibmvs.model.network import IBMVS, DepthOutput, Features, ViewCameras
+
+#: ``(factor, iterations)`` pairs, factors decreasing: the iterations run at ``1 / factor`` size first.
+Schedule = Sequence[tuple[int, int]]
+
+
+def parse_coarse_start(text: str) -> tuple[tuple[int, int], ...]:
+    """``"4:1,2:3"`` -> ``((4, 1), (2, 3))`` (``""`` -> ``()``, the plain algorithm).
+
+    Raises :class:`InputError` (one line naming ``--coarse-start``) for anything else.
+    """
+    out = []
+    for part in filter(None, text.replace(" ", "").split(",")):
+        try:
+            factor, n = (int(x) for x in part.split(":"))
+        except ValueError:
+            raise InputError(f"--coarse-start: {part!r} is not FACTOR:ITERATIONS") from None
+        if factor not in (2, 4, 8) or n < 1:
+            raise InputError(f"--coarse-start: {part!r}: the factor must be 2, 4 or 8 and the iterations at least 1")
+        out.append((factor, n))
+    factors = [f for f, _ in out]
+    if factors != sorted(set(factors), reverse=True):
+        raise InputError(f"--coarse-start: {text!r}: the factors must decrease")
+    return tuple(out)
+
+
+def schedule_multiple(schedule: Schedule) -> int:
+    """The factor the image sides must be multiples of (times the model's stride)."""
+    return max([1, *(f for f, _ in schedule)])
+
+
+def coarse_start_infer(model: IBMVS, ref_images: torch.Tensor, src_images: torch.Tensor, cams: ViewCameras,
+                       depth_min: torch.Tensor, depth_max: torch.Tensor, iterations: int | None,
+                       schedule: Schedule, return_history: bool = False,
+                       full_features: tuple[Features, Features] | None = None) -> DepthOutput:
+    """Depth of ``ref_images [B, 3, H, W]`` from ``src_images [B, S, 3, H, W]`` with ``schedule``.
+
+    ``H, W``: multiples of the stride times :func:`schedule_multiple`. The confidence is the sum of the
+    passes' shares (coarse ones upsampled); the history, if asked, holds the full-size iterations only.
+    ``full_features``: the FPN features of ``(ref_images, src_images flattened)``, if already at hand.
+    """
+    T = iterations or model.cfg.iterations
+    if sum(n for _, n in schedule) >= T:
+        raise ValueError(f"coarse start {tuple(schedule)} leaves no full-size iteration of T = {T}")
+    B, S = src_images.shape[:2]
+    size = ref_images.shape[-2:]
+    init, confidence, start = None, None, 0
+    for factor, n in [*schedule, (1, T - sum(n for _, n in schedule))]:
+        ref, src, c = ref_images, src_images, cams
+        if factor > 1:
+            ref = F.avg_pool2d(ref_images, factor)
+            src = F.avg_pool2d(src_images.flatten(0, 1), factor).unflatten(0, (B, S))
+            c = ViewCameras(scale_intrinsics(cams.K_ref, 1 / factor), scale_intrinsics(cams.K_src, 1 / factor),
+                            cams.R, cams.t)
+        if init is not None:
+            init = F.interpolate(init, size=ref.shape[-2:], mode="bilinear", align_corners=False)
+        if factor == 1 and full_features is not None:
+            ref_f, src_f = full_features
+        else:
+            feats = model.encode(torch.cat([ref, src.flatten(0, 1)], 0))
+            ref_f, src_f = Features([x[:B] for x in feats.levels]), Features([x[B:] for x in feats.levels])
+        out = model.infer(ref_f, src_f, c, depth_min, depth_max, T, return_history and factor == 1, start=start, stop=start + n,
+                          init=init)
+        share = out.confidence if factor == 1 else F.interpolate(out.confidence, size=size, mode="bilinear",
+                                                                 align_corners=False)
+        confidence = share if confidence is None else confidence + share
+        init, start = out.inv_depth, start + n
+    out.confidence = confidence.clamp(0, 1)
+    return out

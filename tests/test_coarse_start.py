@@ -1,0 +1,76 @@
+"""Coarse start (ibmvs.model.coarse_start): the first iterations on downscaled images."""
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from ibmvs.errors import InputError
+from ibmvs.model import IBMVS, Features, ViewCameras, estimate_depth
+from ibmvs.model.coarse_start import coarse_start_infer, parse_coarse_start
+from tests.test_model import rig_cameras, small_rig
+
+
+def test_parse_coarse_start():
+    assert parse_coarse_start("") == ()
+    assert parse_coarse_start("2:3") == ((2, 3),)
+    assert parse_coarse_start(" 4:1, 2:3 ") == ((4, 1), (2, 3))
+    for bad in ("2", "2:x", "3:1", "2:0", "2:1,4:1", "2:1,2:1"):
+        with pytest.raises(InputError, match="^--coarse-start: "):
+            parse_coarse_start(bad)
+
+
+def _rig(H=64, W=96, S=2, seed=5):
+    torch.manual_seed(seed)
+    model = IBMVS().eval()
+    K, ref, srcs = small_rig(S, H, W, f=80.0)
+    cams = rig_cameras(K, ref, srcs, torch.float64)
+    ref_img, src_img = torch.rand(1, 3, H, W), torch.rand(1, S, 3, H, W)
+    return model, ref_img, src_img, cams, torch.tensor([1.0]), torch.tensor([4.0])
+
+
+def _f32(cams: ViewCameras) -> ViewCameras:
+    return ViewCameras(*(x.float() for x in (cams.K_ref, cams.K_src, cams.R, cams.t)))
+
+
+@torch.inference_mode()
+def test_coarse_start_is_the_half_size_search_then_the_full_size_one(one_cpu_thread):
+    """Built by hand: k iterations of the plain algorithm on 2x2-averaged images with intrinsics
+    diag(1/2, 1/2, 1) K (float64), the hypothesis H^k upsampled, then iterations k .. T-1 at full size."""
+    model, ref, src, cams, d_min, d_max = _rig()
+    T, k = 5, 2
+    out = estimate_depth(model, ref, src, _f32(cams), d_min, d_max, T, coarse_start=((2, k),))
+
+    half = torch.diag(torch.tensor([0.5, 0.5, 1.0], dtype=torch.float64))
+    small_cams = ViewCameras(half @ cams.K_ref, half @ cams.K_src, cams.R, cams.t)
+    small_ref = ref.unfold(2, 2, 2).unfold(3, 2, 2).mean((-1, -2))
+    small_src = src.unfold(3, 2, 2).unfold(4, 2, 2).mean((-1, -2))
+    small = estimate_depth(model, small_ref, small_src, _f32(small_cams), d_min, d_max, T, return_history=True)
+    H_k = small.history[k].inv_depth  # the hypothesis after k iterations
+    init = F.interpolate(H_k, scale_factor=2, mode="bilinear", align_corners=False)
+    feats = model.encode(torch.cat([ref, src.flatten(0, 1)], 0))
+    fine = model.infer(Features([x[:1] for x in feats.levels]), Features([x[1:] for x in feats.levels]), _f32(cams),
+                       d_min, d_max, T, start=k, init=init)
+    torch.testing.assert_close(out.inv_depth, fine.inv_depth, rtol=1e-5, atol=1e-6)
+    # the fine pass moved at most R / 2^k from the upsampled start
+    assert (out.inv_depth - init).abs().max() <= 0.75 / 2 ** k + 1e-6
+    assert 0 <= out.confidence.min() and out.confidence.max() <= 1
+
+
+@torch.inference_mode()
+def test_coarse_start_pads_to_its_factor_and_crops_back(one_cpu_thread):
+    model, ref, src, cams, d_min, d_max = _rig(H=40, W=56)  # multiples of 8, not of 16 * 4
+    out = estimate_depth(model, ref, src, _f32(cams), d_min, d_max, 4, return_history=True,
+                         coarse_start=((4, 1), (2, 1)))
+    assert out.depth.shape == out.confidence.shape == (1, 1, 40, 56)
+    assert torch.isfinite(out.depth).all() and out.depth.min() >= 1 - 1e-5 and out.depth.max() <= 4 + 1e-5
+    assert [it.t for it in out.history] == [2, 3]  # the full-size iterations
+    assert out.history[0].inv_depth.shape[-2:] == (64, 64)  # padded to multiples of 64
+    plain = estimate_depth(model, ref, src, _f32(cams), d_min, d_max, 4)
+    assert not torch.equal(out.depth, plain.depth)
+
+
+def test_coarse_start_needs_a_full_size_iteration():
+    model, ref, src, cams, d_min, d_max = _rig()
+    with pytest.raises(ValueError, match="no full-size iteration"):
+        coarse_start_infer(model, ref, src, _f32(cams), d_min, d_max, 3, ((2, 3),))

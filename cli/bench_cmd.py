@@ -9,6 +9,7 @@ from __future__ import annotations
 import click
 
 from ibmvs.bench import BenchConfig, format_report, parse_resolution, run_bench
+from ibmvs.model.coarse_start import parse_coarse_start
 from ibmvs.io import strict_json
 
 
@@ -16,6 +17,8 @@ from ibmvs.io import strict_json
 @click.option("--resolution", default="1984x1312", show_default=True, help="WIDTHxHEIGHT of the synthetic images.")
 @click.option("--sources", type=int, default=4, show_default=True, help="Source views S per reference view.")
 @click.option("--iters", type=int, default=9, show_default=True, help="Iterations T of the depth inference.")
+@click.option("--coarse-start", default="", metavar="FACTOR:N[,...]",
+              help="The first N iterations on images downscaled FACTOR times, as reconstruct --coarse-start.")
 @click.option("--dtype", type=click.Choice(["auto", "float32", "bfloat16"]), default="auto", show_default=True,
               help="Compute precision (bfloat16 = autocast; auto = bfloat16 on CUDA, float32 on the CPU).")
 @click.option("--backend", type=click.Choice(["auto", "torch", "ext"]), default="auto", show_default=True,
@@ -42,11 +45,12 @@ from ibmvs.io import strict_json
 @click.option("--kernels", "top_kernels", type=click.IntRange(min=0), default=0, show_default=True,
               help="With --profile: list this many kernels with the most device time (CPU: operators by CPU time).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of the table.")
-def command(resolution, sources, iters, dtype, backend, device, warmup, repeats, views, scene_kind, seed, weights,
+def command(resolution, sources, iters, coarse_start, dtype, backend, device, warmup, repeats, views, scene_kind, seed, weights,
             cudnn_benchmark, channels_last, source_chunk, cuda_graphs, compile_nets, profile, top_kernels, as_json):
     """Benchmark the depth estimation on a synthetic scene."""
     cfg = BenchConfig(
-        resolution=parse_resolution(resolution), sources=sources, iters=iters, dtype=dtype, backend=backend,
+        resolution=parse_resolution(resolution), sources=sources, iters=iters,
+        coarse_start=parse_coarse_start(coarse_start), dtype=dtype, backend=backend,
         device=device, warmup=warmup, repeats=repeats, views=views, seed=seed, weights=weights,
         scene_kind=scene_kind, cudnn_benchmark=cudnn_benchmark, channels_last=channels_last, source_chunk=source_chunk,
         cuda_graphs=cuda_graphs, compile=compile_nets, profile=profile, top_kernels=top_kernels,

@@ -146,6 +146,31 @@ def test_cli_table_without_profile_or_fusion():
     assert "fusion not timed" in res.stdout  # one timed view cannot be fused
 
 
+def test_cli_coarse_start_times_the_coarse_start_depth():
+    """--coarse-start reaches the timed depth maps: they are estimate_depth's with that schedule."""
+    from ibmvs.data.synthetic import SynthConfig, generate_scene
+
+    args = ["bench", "--resolution", "64x64", "--iters", "3", "--coarse-start", "2:1", "--repeats", "1", "--warmup",
+            "0", "--views", "5", "--device", "cpu", "--backend", "torch", "--no-profile", "--json", "--seed", "4"]
+    res = CliRunner().invoke(cli, args)
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.stdout.strip().splitlines()[-1])
+    assert report["config"]["coarse_start"] == [[2, 1]]
+    cfg = BenchConfig(resolution=(64, 64), iters=3, coarse_start=((2, 1),), repeats=1, warmup=0, views=5,
+                      device="cpu", backend="torch", seed=4, profile=False)
+    run = run_bench_detailed(cfg)
+    (r,) = run.refs
+    synth = generate_scene(SynthConfig(kind="room", num_views=5, width=64, height=64, seed=4))
+    src = run.report["scene"]["sources"][str(r)]
+    R, t = relative_pose(synth.R[r].double(), synth.t[r].double(), synth.R[src].double(), synth.t[src].double())
+    cams = ViewCameras(synth.K[r][None], synth.K[src][None], R[None].float(), t[None].float())
+    lo, hi = run.report["scene"]["depth_ranges"][str(r)]
+    model, _, _ = load_bench_model(None, torch.device("cpu"), 4)
+    args = (model, synth.images[r][None], synth.images[src][None], cams, torch.tensor([lo]), torch.tensor([hi]), 3)
+    np.testing.assert_allclose(run.depths[0], estimate_depth(*args, coarse_start=((2, 1),)).depth[0, 0].numpy(), rtol=1e-5)
+    assert not np.allclose(run.depths[0], estimate_depth(*args).depth[0, 0].numpy(), rtol=1e-5)
+
+
 def test_cli_bad_input_is_one_line_error():
     for bad in (["--resolution", "64by48"], ["--views", "3"]):
         proc = subprocess.run([sys.executable, "-m", "ibmvs_cli", "bench", "--device", "cpu", *bad],
@@ -163,7 +188,8 @@ def test_config_validation_and_schedule():
     for bad in ("1984", "axb", "10x10x10"):
         with pytest.raises(InputError):
             parse_resolution(bad)
-    for kw in (dict(views=4), dict(repeats=0), dict(dtype="float16"), dict(resolution=(8, 64)), dict(backend="cuda")):
+    for kw in (dict(views=4), dict(repeats=0), dict(dtype="float16"), dict(resolution=(8, 64)), dict(backend="cuda"),
+               dict(iters=3, coarse_start=((2, 3),))):
         with pytest.raises(InputError):
             BenchConfig(**kw).validate()
     warm, timed, prof = _view_schedule(BenchConfig(views=10, repeats=5, warmup=2))

@@ -24,6 +24,10 @@ class BenchConfig:
     iters: int = 9
     """Iterations ``T`` of the depth inference."""
 
+    coarse_start: tuple[tuple[int, int], ...] = ()
+    """The first iterations on downscaled images (``--coarse-start 2:3``, :mod:`ibmvs.model.coarse_start`);
+    ``()`` is the paper's algorithm, as ``ibmvs reconstruct --coarse-start``."""
+
     dtype: str = "auto"
     """``float32``, ``bfloat16`` (autocast) or ``auto`` (:func:`ibmvs.model.default_dtype`: bfloat16 on
     CUDA), as ``ibmvs reconstruct --dtype`` (same default)."""
@@ -91,6 +95,8 @@ class BenchConfig:
             raise InputError(f"--sources must be >= 1, got {self.sources}")
         if self.iters < 1:
             raise InputError(f"--iters must be >= 1, got {self.iters}")
+        if sum(n for _, n in self.coarse_start) >= self.iters:
+            raise InputError(f"--coarse-start must leave at least one of the {self.iters} iterations at full size")
         if self.dtype not in DTYPES:
             raise InputError(f"--dtype must be auto, float32 or bfloat16, got {self.dtype!r}")
         if self.backend not in ops.BACKENDS:

@@ -21,7 +21,9 @@ def format_report(report: dict) -> str:
     c, d, tm, mem, acc = report["config"], report["device"], report["time"], report["memory"], report["accuracy"]
     lines = [w for w in report["warnings"]]
     lines += [
-        f"ibmvs bench  {c['resolution'][0]}x{c['resolution'][1]}  S={c['sources']}  T={c['iters']}  {report['dtype']}  "
+        f"ibmvs bench  {c['resolution'][0]}x{c['resolution'][1]}  S={c['sources']}  T={c['iters']}"
+        + (f" coarse-start={','.join(f'{f}:{n}' for f, n in c['coarse_start'])}" if c.get("coarse_start") else "")
+        + f"  {report['dtype']}  "
         f"backend={report['backend']}  device={d['device']} ({d.get('name', '')})",
         f"scene        {report['scene']['kind']}, {report['scene']['views']} views, seed {report['scene']['seed']}, "
         f"timed views {report['scene']['timed_views']}",

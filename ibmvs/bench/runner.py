@@ -142,7 +142,7 @@ class _ViewRunner:
 
     def estimate(self, args: tuple):
         with autocast(self.device, self.cfg.dtype):
-            return estimate_depth(self.model, *args, iterations=self.cfg.iters)
+            return estimate_depth(self.model, *args, iterations=self.cfg.iters, coarse_start=self.cfg.coarse_start)
 
     def timed(self, r: int) -> dict:
         """Time, peak memory (CUDA) and depth map ``[H, W]`` of reference ``r``."""
@@ -222,7 +222,8 @@ def run_bench_detailed(cfg: BenchConfig, scene: BenchScene | None = None, model:
     ctx = torch.cuda.device(device) if device.type == "cuda" else contextlib.nullcontext()
     with ctx, _settings(cfg, model, device, warnings):
         backend = ops.resolved_backend(cfg.backend)
-        log(f"bench: {cfg.resolution[0]}x{cfg.resolution[1]}, S={cfg.sources}, T={cfg.iters}, {cfg.dtype}, "
+        log(f"bench: {cfg.resolution[0]}x{cfg.resolution[1]}, S={cfg.sources}, T={cfg.iters}"
+            + (f" (coarse start {cfg.coarse_start})" if cfg.coarse_start else "") + f", {cfg.dtype}, "
             f"backend {backend}, device {device}; {len(warm)} warm-up + {len(timed)} timed views")
         for r in warm:
             runner.estimate(runner.inputs(r))

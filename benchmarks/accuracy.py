@@ -55,7 +55,7 @@ from ibmvs.eval.depth import depth_metrics
 from ibmvs.geometry import scale_intrinsics
 from ibmvs.io import atomic_write_text, strict_json
 from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, ViewCameras, estimate_depth, load_model
-from ibmvs.model.coarse_start import parse_coarse_start
+from ibmvs.model.coarse_start import check_coarse_start, parse_coarse_start
 
 REPO = Path(__file__).resolve().parents[1]
 KIND_SEED_OFFSET = {"object": 0, "room": 50_000}
@@ -138,8 +138,7 @@ class AccuracyConfig:
             raise InputError(f"--num-src: must be >= 1, got {self.num_src}")
         if not self.iterations or min(self.iterations) < 1:
             raise InputError(f"--iterations: must be positive, got {list(self.iterations)}")
-        if sum(n for _, n in self.coarse_start) >= min(self.iterations):
-            raise InputError(f"--coarse-start: fewer iterations than T = {min(self.iterations)} are needed")
+        check_coarse_start(self.coarse_start, min(self.iterations))
         if self.planes < 2 or self.window < 1 or self.window % 2 == 0:
             raise InputError(f"--planes >= 2 and an odd --window are required, got {self.planes}, {self.window}")
         if self.motorcycle_downscale < 1:

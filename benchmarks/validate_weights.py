@@ -1,7 +1,7 @@
 """Quick depth accuracy of checkpoints on held-out synthetic validation scenes (CPU-sized).
 
     python benchmarks/validate_weights.py CKPT [CKPT ...] [--fusion mean|wnet] [--size WxH] [--trace]
-        [--scenes N] [--first-seed S] [--device cpu|cuda] [--sharpen K]
+        [--scenes N] [--first-seed S] [--device cpu|cuda] [--sharpen K] [--coarse-start ";2:3;2:4"]
 
 Seeds 500-502 per kind (``--first-seed S --scenes N``: S .. S+N-1) lie in the validation range (0-999)
 that training never uses. Each scene has 5 views at 128x96 (``--size``); view 0 is the reference, views 1-4 the sources
@@ -11,6 +11,9 @@ With ``--trace`` it adds, per kind and iteration, :func:`ibmvs.eval.decisions.de
 (share of right decisions and of pixels still within reach of their GT). ``--sharpen K`` is an
 experiment, not an inference option: the update (Eq. 2) uses ``sigmoid(K logit(B))`` instead of the
 masks ``B`` (``K = inf``: hard decisions, ``B > 0.5``); the W-Net still sees the entropy of ``B``.
+``--coarse-start`` takes schedules separated by ``;`` (:mod:`ibmvs.model.coarse_start`, ``""`` = the
+paper's algorithm) and prints one line per checkpoint and schedule, with the schedule in it; its
+trace holds the full-size iterations only.
 """
 from __future__ import annotations
 
@@ -28,7 +31,12 @@ from ibmvs.device import keep_freed_host_memory
 from ibmvs.eval.decisions import decision_trace, pool_traces
 from ibmvs.eval.depth import depth_metrics
 from ibmvs.geometry import relative_pose
+from ibmvs.errors import InputError
 from ibmvs.model import ViewCameras, estimate_depth, load_model
+from ibmvs.model.coarse_start import Schedule, check_coarse_start, parse_coarse_start
+
+#: T of every validation run.
+ITERATIONS = 8
 
 FIRST_SEED = 500
 
@@ -43,13 +51,21 @@ FIRST_SEED = 500
               help="Seed of the first scene (the validation range is 0-999).")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
 @click.option("--sharpen", type=float, default=None, help="Experiment: masks in the update sharpened by this factor.")
-def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen):
+@click.option("--coarse-start", "coarse_starts", default=None,
+              help="Schedules FACTOR:N[,...] separated by ';', each run ('' = the paper's algorithm).")
+def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen, coarse_starts):
     if first_seed + scenes > 1000:
         raise click.UsageError(f"--first-seed {first_seed} --scenes {scenes} leaves the validation seeds 0-999")
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise click.UsageError("--device: CUDA is not available")
     if device == "cpu":
         torch.set_num_threads(1)  # as every CPU record of this script was made
+    try:
+        schedules = [parse_coarse_start(text) for text in (coarse_starts or "").split(";")]
+        for schedule in schedules:
+            check_coarse_start(schedule, ITERATIONS)
+    except InputError as e:
+        raise click.UsageError(str(e))
     if sharpen is not None:
         sharpen_update_masks(sharpen)
     keep_freed_host_memory()  # as the ibmvs command: CPU inference reuses freed buffers
@@ -64,22 +80,27 @@ def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen):
         model = load_model(checkpoint, device)
         if fusion != "checkpoint":
             model.cfg.fusion = fusion
-        result = {"checkpoint": checkpoint}
-        for kind, kind_scenes in rendered.items():
-            result[kind] = evaluate(model, kind_scenes, trace, device)
-        result["setting"] = setting
-        click.echo(json.dumps(result))
+        for schedule in schedules:
+            result = {"checkpoint": checkpoint}
+            if coarse_starts is not None:
+                result["coarse_start"] = ",".join(f"{f}:{n}" for f, n in schedule)
+            for kind, kind_scenes in rendered.items():
+                result[kind] = evaluate(model, kind_scenes, trace, device, schedule)
+            result["setting"] = setting
+            click.echo(json.dumps(result))
 
 
-def evaluate(model, scenes, trace: bool, device) -> dict:
-    """Pixel-pooled depth metrics (and, with ``trace``, the pooled decision trace) of ``model`` on ``scenes``."""
+def evaluate(model, scenes, trace: bool, device, coarse_start: Schedule = ()) -> dict:
+    """Pixel-pooled depth metrics (and, with ``trace``, the pooled decision trace) of ``model`` on ``scenes``,
+    with each scene's share under 1 %."""
     preds, gts, traces = [], [], []
     for sc in scenes:
         R, t = relative_pose(sc.R[0].double(), sc.t[0].double(), sc.R[1:].double(), sc.t[1:].double())
         cams = ViewCameras(sc.K[:1], sc.K[1:][None], R[None].float(), t[None].float()).to(device)
         d_min, d_max = sc.depth_ranges[0]
         out = estimate_depth(model, sc.images[:1].to(device), sc.images[1:][None].to(device), cams,
-                             d_min[None].to(device), d_max[None].to(device), 8, return_history=trace)
+                             d_min[None].to(device), d_max[None].to(device), ITERATIONS, return_history=trace,
+                             coarse_start=coarse_start)
         if trace:
             traces.append(decision_trace(out.history, sc.depths[0].to(device), float(d_min), float(d_max),
                                          model.cfg.fusion))
@@ -87,7 +108,8 @@ def evaluate(model, scenes, trace: bool, device) -> dict:
         gts.append(sc.depths[0].numpy().ravel())
     m = depth_metrics(np.concatenate(preds)[None], np.concatenate(gts)[None])
     result = {"under_1": m["under"]["1%"], "under_2": m["under"]["2%"], "under_5": m["under"]["5%"],
-              "abs_rel": m["abs_rel"]}
+              "abs_rel": m["abs_rel"],
+              "under_1_per_scene": [round(depth_metrics(p[None], g[None])["under"]["1%"], 5) for p, g in zip(preds, gts)]}
     if trace:
         result["trace"] = [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()}
                            for r in pool_traces(traces)]

@@ -72,5 +72,5 @@ def test_coarse_start_pads_to_its_factor_and_crops_back(one_cpu_thread):
 
 def test_coarse_start_needs_a_full_size_iteration():
     model, ref, src, cams, d_min, d_max = _rig()
-    with pytest.raises(ValueError, match="no full-size iteration"):
+    with pytest.raises(InputError, match="at least one of the 3 iterations at full size"):
         coarse_start_infer(model, ref, src, _f32(cams), d_min, d_max, 3, ((2, 3),))

@@ -607,12 +607,11 @@ def test_a_span_moves_from_its_own_start_hypothesis():
     model, ref, src, cams, d_min, d_max = _encoded_rig()
     T, k = 5, 2
     first = model.infer(ref, src, cams, d_min, d_max, T, stop=k)
-    other = torch.full_like(first.inv_depth, 0.5)  # 1 / 2: inside [1/4, 1]
+    other = torch.full_like(first.inv_depth, 0.26)  # inside [1/4, 1], far from H^0 = 0.625
     rest = model.infer(ref, src, cams, d_min, d_max, T, start=k, init=other)
-    # steps R / 2^(t+1) for t >= k: at most R / 2^k in total, from the given start
-    R = 1 / 4 - 1.0
-    assert (rest.inv_depth - other).abs().max() <= abs(R) / 2 ** k + 1e-6
-    assert not torch.allclose(rest.inv_depth, model.infer(ref, src, cams, d_min, d_max, T).inv_depth)
+    # the steps |R| / 2^(t+1) of t = k .. T-1 add up to 0.164: from H^0 no pixel could come that near 0.26
+    reach = 0.75 * sum(2.0 ** -(t + 1) for t in range(k, T))
+    assert (rest.inv_depth - other).abs().max() <= reach + 1e-6 < 0.625 - reach - 0.26
 
 
 def test_graph_path_passes_the_span_through(monkeypatch):

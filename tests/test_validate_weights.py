@@ -62,3 +62,24 @@ def test_seeds_outside_the_validation_range_are_refused():
 
     r = CliRunner().invoke(load_benchmark("validate_weights").main, ["x.pt", "--first-seed", "990", "--scenes", "16"])
     assert r.exit_code == 2 and "validation seeds 0-999" in r.output
+
+
+def test_coarse_start_schedules_each_print_a_line():
+    """--coarse-start ';2:1': the '' line is the run without the option (but for its key), the 2:1 line
+    differs; a schedule without a full-size iteration is refused."""
+    from click.testing import CliRunner
+
+    from ibmvs.model.checkpoint import DEFAULT_WEIGHTS
+
+    script = load_benchmark("validate_weights")
+    args = [str(DEFAULT_WEIGHTS), "--fusion", "wnet", "--size", "64x64", "--scenes", "1", "--first-seed", "7"]
+    plain = CliRunner().invoke(script.main, args)
+    both = CliRunner().invoke(script.main, [*args, "--coarse-start", ";2:1"])
+    assert plain.exit_code == 0 and both.exit_code == 0, (plain.output, both.output)
+    lines = [json.loads(line) for line in both.output.splitlines()]
+    assert [r.pop("coarse_start") for r in lines] == ["", "2:1"]
+    assert lines[0] == json.loads(plain.output)
+    assert lines[1]["room"]["under_1"] != lines[0]["room"]["under_1"]
+    assert len(lines[0]["room"]["under_1_per_scene"]) == 1
+    bad = CliRunner().invoke(script.main, [*args, "--coarse-start", "2:8"])
+    assert bad.exit_code == 2 and "at least one of the 8 iterations" in bad.output

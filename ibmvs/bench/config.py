@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from ibmvs import ops
 from ibmvs.errors import InputError
+from ibmvs.model.coarse_start import check_coarse_start
 
 DTYPES = ("auto", "float32", "bfloat16")
 SCENE_KINDS = ("room", "object")
@@ -95,8 +96,7 @@ class BenchConfig:
             raise InputError(f"--sources must be >= 1, got {self.sources}")
         if self.iters < 1:
             raise InputError(f"--iters must be >= 1, got {self.iters}")
-        if sum(n for _, n in self.coarse_start) >= self.iters:
-            raise InputError(f"--coarse-start must leave at least one of the {self.iters} iterations at full size")
+        check_coarse_start(self.coarse_start, self.iters)
         if self.dtype not in DTYPES:
             raise InputError(f"--dtype must be auto, float32 or bfloat16, got {self.dtype!r}")
         if self.backend not in ops.BACKENDS:

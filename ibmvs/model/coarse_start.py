@@ -42,6 +42,12 @@ def parse_coarse_start(text: str) -> tuple[tuple[int, int], ...]:
     return tuple(out)
 
 
+def check_coarse_start(schedule: Schedule, iterations: int) -> None:
+    """Raise :class:`InputError` unless ``schedule`` leaves at least one of the ``iterations`` at full size."""
+    if sum(n for _, n in schedule) >= iterations:
+        raise InputError(f"--coarse-start must leave at least one of the {iterations} iterations at full size")
+
+
 def schedule_multiple(schedule: Schedule) -> int:
     """The factor the image sides must be multiples of (times the model's stride)."""
     return max([1, *(f for f, _ in schedule)])
@@ -58,8 +64,7 @@ def coarse_start_infer(model: IBMVS, ref_images: torch.Tensor, src_images: torch
     ``full_features``: the FPN features of ``(ref_images, src_images flattened)``, if already at hand.
     """
     T = iterations or model.cfg.iterations
-    if sum(n for _, n in schedule) >= T:
-        raise ValueError(f"coarse start {tuple(schedule)} leaves no full-size iteration of T = {T}")
+    check_coarse_start(schedule, T)
     B, S = src_images.shape[:2]
     size = ref_images.shape[-2:]
     init, confidence, start = None, None, 0
@@ -77,11 +82,11 @@ def coarse_start_infer(model: IBMVS, ref_images: torch.Tensor, src_images: torch
         else:
             feats = model.encode(torch.cat([ref, src.flatten(0, 1)], 0))
             ref_f, src_f = Features([x[:B] for x in feats.levels]), Features([x[B:] for x in feats.levels])
-        out = model.infer(ref_f, src_f, c, depth_min, depth_max, T, return_history and factor == 1, start=start, stop=start + n,
-                          init=init)
+        out = model.infer(ref_f, src_f, c, depth_min, depth_max, T, return_history and factor == 1, start=start,
+                          stop=start + n, init=init)
         share = out.confidence if factor == 1 else F.interpolate(out.confidence, size=size, mode="bilinear",
                                                                  align_corners=False)
         confidence = share if confidence is None else confidence + share
         init, start = out.inv_depth, start + n
-    out.confidence = confidence.clamp(0, 1)
+    out.confidence = confidence  # bilinear upsampling keeps each share's bounds: the sum stays in [0, 1]
     return out

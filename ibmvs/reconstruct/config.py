@@ -5,6 +5,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ibmvs.errors import InputError
+from ibmvs.model.coarse_start import check_coarse_start
 
 #: Default longest image side when ``max_size`` is not given, per device type. Chosen so that a
 #: run completes in reasonable time: on a 2-core CPU a 640-pixel view takes tens of seconds, on a
@@ -73,8 +74,7 @@ class ReconstructConfig:
             raise InputError(f"--num-src must be >= 1, got {self.num_src}")
         if self.iters < 1:
             raise InputError(f"--iters must be >= 1, got {self.iters}")
-        if sum(n for _, n in self.coarse_start) >= self.iters:
-            raise InputError(f"--coarse-start must leave at least one of the {self.iters} iterations at full size")
+        check_coarse_start(self.coarse_start, self.iters)
         if self.max_size is not None and self.max_size < 32:
             raise InputError(f"--max-size must be >= 32 pixels, got {self.max_size}")
         if self.dtype not in ("auto", "float32", "bfloat16"):

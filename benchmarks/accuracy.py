@@ -55,7 +55,7 @@ from ibmvs.eval.depth import depth_metrics
 from ibmvs.geometry import scale_intrinsics
 from ibmvs.io import atomic_write_text, strict_json
 from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, ViewCameras, estimate_depth, load_model
-from ibmvs.model.coarse_start import check_coarse_start, parse_coarse_start
+from ibmvs.model.coarse_start import CoarseStart, check_coarse_start, parse_coarse_start, resolve_coarse_start
 
 REPO = Path(__file__).resolve().parents[1]
 KIND_SEED_OFFSET = {"object": 0, "room": 50_000}
@@ -92,9 +92,9 @@ class AccuracyConfig:
     iterations: tuple[int, ...] = (8, 9)
     """Iteration counts T reported for the network."""
 
-    coarse_start: tuple[tuple[int, int], ...] = ()
-    """The network's first iterations on downscaled images (``--coarse-start 2:3``,
-    :mod:`ibmvs.model.coarse_start`); ``()`` is the paper's algorithm."""
+    coarse_start: CoarseStart = ()
+    """The network's first iterations on downscaled images (``--coarse-start 2:3``, or ``auto``, as
+    reconstruct's default, per image size; :mod:`ibmvs.model.coarse_start`); ``()`` is the paper's algorithm."""
 
     seed_base: int = 900_000
     """Scene i of a kind has seed ``seed_base + {object: 0, room: 50000}[kind] + i``."""
@@ -138,7 +138,8 @@ class AccuracyConfig:
             raise InputError(f"--num-src: must be >= 1, got {self.num_src}")
         if not self.iterations or min(self.iterations) < 1:
             raise InputError(f"--iterations: must be positive, got {list(self.iterations)}")
-        check_coarse_start(self.coarse_start, min(self.iterations))
+        if self.coarse_start != "auto":
+            check_coarse_start(self.coarse_start, min(self.iterations))
         if self.planes < 2 or self.window < 1 or self.window % 2 == 0:
             raise InputError(f"--planes >= 2 and an odd --window are required, got {self.planes}, {self.window}")
         if self.motorcycle_downscale < 1:
@@ -184,9 +185,10 @@ def _sync(device: torch.device) -> None:
 
 
 def run_network(model: IBMVS, s: dict, iterations: tuple[int, ...], device: torch.device,
-                coarse_start: tuple[tuple[int, int], ...] = ()) -> tuple[dict, float]:
+                coarse_start: CoarseStart = ()) -> tuple[dict, float]:
     """``({T: depth [H, W] numpy}, seconds)`` for every requested T, from one run of max(T)."""
     T = max(iterations)
+    coarse_start = resolve_coarse_start(coarse_start, s["ref_image"].shape[-1], s["ref_image"].shape[-2], T)
     cams = ViewCameras(s["ref_K"][None], s["src_K"][None], s["rel_R"][None], s["rel_t"][None])
     _sync(device)
     t0 = time.perf_counter()
@@ -411,8 +413,9 @@ def run(cfg: AccuracyConfig, command: str = "") -> dict:
 @click.option("--no-motorcycle", is_flag=True, help="Skip the Middlebury motorcycle pair.")
 @click.option("--tag", default=None, help="Result name: benchmarks/results/accuracy_<tag>.json.")
 @click.option("--out-dir", default=AccuracyConfig.out_dir, show_default=True, help="Folder of the result file.")
-@click.option("--coarse-start", default="", show_default=True,
-              help="FACTOR:ITERATIONS[,...]: the network's first iterations on downscaled images ('' = the paper's).")
+@click.option("--coarse-start", default="none", show_default=True,
+              help="FACTOR:ITERATIONS[,...]: the network's first iterations on downscaled images; auto: "
+                   "reconstruct's default, by image size; none: the paper's algorithm.")
 def main(weights, device, scenes, max_minutes, quick, planes, kinds, no_motorcycle, tag, out_dir, coarse_start):
     """Accuracy of IB-MVS vs. a plane-sweep baseline on held-out synthetic scenes and the Middlebury motorcycle."""
     keep_freed_host_memory()  # as the ibmvs command (matters on the CPU)

@@ -33,7 +33,7 @@ from ibmvs.eval.depth import depth_metrics
 from ibmvs.geometry import relative_pose
 from ibmvs.errors import InputError
 from ibmvs.model import ViewCameras, estimate_depth, load_model
-from ibmvs.model.coarse_start import Schedule, check_coarse_start, parse_coarse_start
+from ibmvs.model.coarse_start import Schedule, check_coarse_start, parse_coarse_start, resolve_coarse_start
 
 #: T of every validation run.
 ITERATIONS = 8
@@ -52,7 +52,8 @@ FIRST_SEED = 500
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
 @click.option("--sharpen", type=float, default=None, help="Experiment: masks in the update sharpened by this factor.")
 @click.option("--coarse-start", "coarse_starts", default=None,
-              help="Schedules FACTOR:N[,...] separated by ';', each run ('' = the paper's algorithm).")
+              help="Schedules FACTOR:N[,...] separated by ';', each run ('' or none = the paper's algorithm, "
+                   "auto = reconstruct's default for --size).")
 def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen, coarse_starts):
     if first_seed + scenes > 1000:
         raise click.UsageError(f"--first-seed {first_seed} --scenes {scenes} leaves the validation seeds 0-999")
@@ -60,8 +61,10 @@ def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen, 
         raise click.UsageError("--device: CUDA is not available")
     if device == "cpu":
         torch.set_num_threads(1)  # as every CPU record of this script was made
+    width, height = (int(x) for x in size.lower().split("x"))
     try:
-        schedules = [parse_coarse_start(text) for text in (coarse_starts or "").split(";")]
+        schedules = [resolve_coarse_start(parse_coarse_start(text), width, height, ITERATIONS)
+                     for text in (coarse_starts or "").split(";")]
         for schedule in schedules:
             check_coarse_start(schedule, ITERATIONS)
     except InputError as e:
@@ -69,7 +72,6 @@ def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen, 
     if sharpen is not None:
         sharpen_update_masks(sharpen)
     keep_freed_host_memory()  # as the ibmvs command: CPU inference reuses freed buffers
-    width, height = (int(x) for x in size.lower().split("x"))
     seeds = range(first_seed, first_seed + scenes)
     rendered = {kind: [generate_scene(SynthConfig(kind=kind, num_views=5, width=width, height=height, seed=seed))
                        for seed in seeds] for kind in ("object", "room")}
@@ -83,7 +85,7 @@ def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen, 
         for schedule in schedules:
             result = {"checkpoint": checkpoint}
             if coarse_starts is not None:
-                result["coarse_start"] = ",".join(f"{f}:{n}" for f, n in schedule)
+                result["coarse_start"] = ",".join(f"{f}:{n}" for f, n in schedule)  # "" = the paper's
             for kind, kind_scenes in rendered.items():
                 result[kind] = evaluate(model, kind_scenes, trace, device, schedule)
             result["setting"] = setting

@@ -17,8 +17,9 @@ from ibmvs.io import strict_json
 @click.option("--resolution", default="1984x1312", show_default=True, help="WIDTHxHEIGHT of the synthetic images.")
 @click.option("--sources", type=int, default=4, show_default=True, help="Source views S per reference view.")
 @click.option("--iters", type=int, default=9, show_default=True, help="Iterations T of the depth inference.")
-@click.option("--coarse-start", default="", metavar="FACTOR:N[,...]",
-              help="The first N iterations on images downscaled FACTOR times, as reconstruct --coarse-start.")
+@click.option("--coarse-start", default="auto", show_default=True, metavar="auto|none|FACTOR:N[,...]",
+              help="The first N iterations on images downscaled FACTOR times, as reconstruct --coarse-start "
+                   "(none: the paper's algorithm).")
 @click.option("--dtype", type=click.Choice(["auto", "float32", "bfloat16"]), default="auto", show_default=True,
               help="Compute precision (bfloat16 = autocast; auto = bfloat16 on CUDA, float32 on the CPU).")
 @click.option("--backend", type=click.Choice(["auto", "torch", "ext"]), default="auto", show_default=True,

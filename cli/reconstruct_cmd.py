@@ -22,8 +22,9 @@ from ibmvs.view_selection import parse_depth_range
                    f"{DEFAULT_MAX_SIZE['cpu']} on the CPU (lowered automatically if memory is short).")
 @click.option("--num-src", type=int, default=4, show_default=True, help="Source views per reference view.")
 @click.option("--iters", type=int, default=9, show_default=True, help="IB-MVS iterations T.")
-@click.option("--coarse-start", default="", metavar="FACTOR:N[,...]",
-              help="Run the first N iterations on images downscaled FACTOR times (e.g. 2:3; ours, not the paper's).")
+@click.option("--coarse-start", default="auto", show_default=True, metavar="auto|none|FACTOR:N[,...]",
+              help="Run the first N iterations on images downscaled FACTOR times (e.g. 2:3; ours, not the paper's); "
+                   "auto: by the depth-map size; none: the paper's algorithm.")
 @click.option("--depth-range", type=str, default=None, help="MIN,MAX depth for every view (default: from the sparse points).")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda or cuda:N.")
 @click.option("--dtype", type=click.Choice(["auto", "float32", "bfloat16"]), default="auto", show_default=True,

@@ -7,17 +7,45 @@ import torch.nn.functional as F
 
 from ibmvs.errors import InputError
 from ibmvs.model import IBMVS, Features, ViewCameras, estimate_depth
-from ibmvs.model.coarse_start import coarse_start_infer, parse_coarse_start
+from ibmvs.model.coarse_start import (AUTO_FIRST_SIDE, auto_coarse_start, check_coarse_start, coarse_start_infer,
+                                      format_coarse_start, parse_coarse_start, resolve_coarse_start)
 from tests.test_model import rig_cameras, small_rig
 
 
 def test_parse_coarse_start():
-    assert parse_coarse_start("") == ()
+    assert parse_coarse_start("") == () and parse_coarse_start("none") == () and parse_coarse_start(" None ") == ()
+    assert parse_coarse_start("auto") == "auto" and parse_coarse_start("AUTO") == "auto"
+    for text in ("4:2,2:1", "2:3", "8:2,4:1,2:1"):
+        assert format_coarse_start(parse_coarse_start(text)) == text
+    assert format_coarse_start(()) == "none"
     assert parse_coarse_start("2:3") == ((2, 3),)
     assert parse_coarse_start(" 4:1, 2:3 ") == ((4, 1), (2, 3))
     for bad in ("2", "2:x", "3:1", "2:0", "2:1,4:1", "2:1,2:1"):
         with pytest.raises(InputError, match="^--coarse-start: "):
             parse_coarse_start(bad)
+
+
+def test_auto_coarse_start_by_image_size():
+    # the sizes the rule was chosen at (benchmarks/README.md) and its ends
+    assert auto_coarse_start(320, 240, 9) == () and auto_coarse_start(639, 400, 9) == ()
+    assert auto_coarse_start(640, 480, 8) == ((2, 2),) and auto_coarse_start(480, 640, 8) == ((2, 2),)
+    assert auto_coarse_start(1024, 768, 9) == ((2, 2),)
+    for w, h in [(1025, 700), (1280, 960), (1600, 1067), (1984, 1312), (2048, 1536)]:
+        assert auto_coarse_start(w, h, 9) == ((4, 2), (2, 1)), (w, h)
+    assert auto_coarse_start(4000, 3000, 9) == ((8, 2), (4, 1), (2, 1))
+    assert auto_coarse_start(9000, 6000, 9) == ((8, 2), (4, 1), (2, 1))  # 8 is the largest factor
+    assert auto_coarse_start(1984, 1312, 5) == ()  # too few iterations: the paper's algorithm
+    for side in range(640, 9000, 37):
+        schedule = auto_coarse_start(side, side // 2, 6)
+        first, n = schedule[0]
+        assert n == 2 and side / first <= AUTO_FIRST_SIDE or first == 8  # the first decisions at <= 512 px
+        assert first == 2 or side / (first // 2) > AUTO_FIRST_SIDE  # ... with the smallest such factor
+        assert [f for f, _ in schedule] == [first >> k for k in range(len(schedule))] and schedule[-1][0] == 2
+        check_coarse_start(schedule, 6)  # leaves full-size iterations
+        assert 6 - sum(n for _, n in schedule) >= 2
+    assert resolve_coarse_start("auto", 640, 480, 8) == ((2, 2),)
+    assert resolve_coarse_start(((4, 1),), 640, 480, 8) == ((4, 1),)  # an explicit schedule stays
+    assert resolve_coarse_start((), 1984, 1312, 9) == ()
 
 
 def _rig(H=64, W=96, S=2, seed=5):

@@ -213,6 +213,20 @@ def test_cpu_deform_conv_low_precision(ext, dtype, tol):
         assert_close_scaled(g_ext[name], g_ref[name], tol, f"grad {name} {dtype}")
 
 
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_reference_deform_conv_samples_half_precision_features_at_float32_positions(dtype):
+    # a source 640 pixels wide with features that change from pixel to pixel: sampling positions
+    # rounded to bfloat16 would be off by up to 2.5 pixels there, and the output by O(1). The
+    # reference (the CPU fallback and the ops' oracle) must match float64 on the rounded values
+    # within the rounding of the samples and of the contraction.
+    case = make_case(N=2, C=4, Hs=480, Ws=640, H=12, W=16, Cout=4, seed=11, dtype=dtype)
+    exact = {k: (None if v is None else v.double()) for k, v in case.items()}
+    out = ref.epipolar_deform_conv(**case)
+    assert out.dtype == dtype
+    assert sampling_coverage(case)[2] > 1000  # most taps inside the wide source
+    assert_close_scaled(out, ref.epipolar_deform_conv(**exact), 3e-2, f"forward {dtype}")
+
+
 def test_cpu_deform_conv_inside_autocast(ext):
     # autocast must not reach the kernel's own camera products (it would make them bfloat16)
     case = make_case(dtype=torch.float32)
@@ -308,6 +322,20 @@ def test_cpu_entropy_matches_reference(ext, dtype, tol):
     (g_ext,) = torch.autograd.grad(e_ext, m, cot)
     assert_close_scaled(g_ext, g_ref, tol * 10, "entropy gradient")
     assert (g_ext.view(-1)[:4] == 0).all()  # clamped entries get no gradient, as with torch.clamp
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_reference_entropy_of_saturated_half_precision_masks_is_finite(dtype):
+    # in half precision 1 - eps rounds to 1: a mask of exactly 1 (a half-precision sigmoid saturates
+    # at logits of about 6 in bfloat16, 8 in float16) must still give the float64 entropy of the clamped value, not NaN
+    saturated = torch.sigmoid(torch.tensor([10.0, 16.0], dtype=dtype))
+    m = torch.cat([torch.tensor([0.0, 0.25, 0.5, 0.999], dtype=dtype), saturated])
+    assert (saturated == 1.0).all()
+    e = ref.entropy(m)
+    assert e.dtype == dtype and torch.isfinite(e).all()
+    b = m.double().clamp(ref.ENTROPY_EPS, 1 - ref.ENTROPY_EPS)
+    exact = -(b * b.log() + (1 - b) * torch.log1p(-b))
+    assert_close_scaled(e, exact, 1e-2, f"entropy {dtype}")
 
 
 def test_cpu_sigmoid_entropy_matches_reference(ext):

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -420,14 +419,42 @@ def test_reconstruct_with_coarse_start(tiny_scene, random_weights, tmp_path):
     out = tmp_path / "cloud.ply"
     code, log = run_cli(reconstruct_args(tiny_scene, out, random_weights, "--coarse-start", "2:2", "--min-views", "1"))
     assert code == 0, log
+    assert "coarse start: 2:2\n" in log
+    config = json.loads((tmp_path / "cloud_workspace" / "ibmvs_config.json").read_text())
+    assert config["coarse_start"] == [[2, 2]] and config["config"]["coarse_start"] == [[2, 2]]
     depth_maps = sorted((tmp_path / "cloud_workspace" / "stereo" / "depth_maps").glob("*.photometric.bin"))
     coarse = {p.name: read_dense_map(p) for p in depth_maps}
     # --resume without --coarse-start recomputes every view (the settings differ), and differently
     code, log = run_cli(reconstruct_args(tiny_scene, out, random_weights, "--min-views", "1", "--resume"))
     assert code == 0, log
+    assert "coarse start: none (auto, by the depth-map size" in log  # the default, at 96 pixels: the paper's
     plain = {p.name: read_dense_map(p) for p in depth_maps}
     assert len(coarse) == 5 and all(not np.array_equal(coarse[n], plain[n]) for n in coarse)
     assert all(coarse[n].shape == plain[n].shape and (coarse[n] > 0).all() for n in coarse)
+
+
+def test_depth_stage_resolves_auto_coarse_start_by_the_largest_view():
+    from ibmvs.reconstruct.depth_stage import DepthEstimator
+    from ibmvs.reconstruct.views import WorkView
+
+    model = IBMVS(ModelConfig(features=(8, 4, 2))).eval()
+    K = np.eye(3)
+
+    def views(*sizes):
+        return [WorkView(f"v{i}", Path("unused"), s, s, K, np.eye(3), np.zeros(3)) for i, s in enumerate(sizes)]
+
+    def resolved(vs, spec="auto", iters=9):
+        return DepthEstimator(model, vs, torch.device("cpu"), "float32", cache_size=1, coarse_start=spec,
+                              iters=iters).coarse_start
+
+    assert resolved(views((320, 240), (320, 240))) == ()
+    assert resolved(views((600, 400), (480, 640))) == ((2, 2),)  # the largest side of all views: 640
+    assert resolved(views((1600, 1067), (1200, 800))) == ((4, 2), (2, 1))
+    assert resolved(views((1600, 1067)), iters=4) == ()
+    assert resolved(views((1600, 1067)), spec=()) == () and resolved(views((320, 240)), spec=((2, 1),)) == ((2, 1),)
+    est = DepthEstimator(model, views((1600, 1067)), torch.device("cpu"), "float32", cache_size=1,
+                         coarse_start="auto", iters=9)
+    assert est.padded == (1088, 1600)  # padded to 16 x 4, the stride times the largest factor
 
 
 @pytest.mark.parametrize("value,needle", [("3:1", "factor must be 2, 4 or 8"), ("2:4", "at least one of the 4"),

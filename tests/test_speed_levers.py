@@ -85,16 +85,42 @@ def test_graphs_capture_at_second_sight_and_keep_only_the_latest():
     g.run(fn, [z, z])
     assert g.captures == 1
     g.run(fn, [z, z])
-    assert g.captures == 2 and g.current.key == signature([z, z])
+    assert g.captures == 2 and list(g.graphs) == [signature([z, z])]
     g.run(fn, [x, y])  # the first signature's graph is gone: seen twice before, so captured again
     assert g.captures == 3
     # a different `extra` setting is a different signature
     g.run(fn, [x, y], extra=("other",))
     assert g.captures == 3
     g.clear()
-    assert g.current is None and not g.seen and g.captures == 3
+    assert not g.graphs and not g.seen and g.captures == 3
     g.clear(counts=True)
     assert (g.captures, g.replays) == (0, 0)
+
+
+def test_graphs_kept_for_every_pass_of_a_view_replay_without_recapture():
+    """A view in two passes (the coarse start) alternates two signatures: with one graph kept each
+    pass would be captured anew at every view; with two kept, both are captured once."""
+    g = _FakeGraphs()
+    small, large = [torch.ones(2), torch.ones(2)], [torch.ones(3), torch.ones(3)]
+    fn = lambda a, b: (a + b,)  # noqa: E731
+    g.keep_at_least(2)
+    for _ in range(5):
+        g.run(fn, small)
+        g.run(fn, large)
+    assert (g.captures, g.replays) == (2, 8)
+    assert list(g.graphs) == [signature(small), signature(large)]  # the least recently used first
+    g.keep_at_least(1)  # never lowers the capacity
+    assert g.capacity == 2
+    third = [torch.ones(4), torch.ones(4)]
+    g.run(fn, third), g.run(fn, third)  # a third signature evicts the least recently used (small)
+    assert set(g.graphs) == {signature(large), signature(third)}
+    g.clear()
+    assert g.capacity == 1
+    one = _FakeGraphs()  # the default: one graph, so the alternation recaptures at every sight
+    for _ in range(5):
+        one.run(fn, small)
+        one.run(fn, large)
+    assert (one.captures, one.replays) == (8, 8)
 
 
 def test_graph_capture_failure_falls_back_to_eager_with_one_warning():
@@ -135,8 +161,8 @@ def test_cuda_graphs_setting_is_inert_on_the_cpu():
 # ------------------------------------------------------------------------ CUDA graphs on a GPU
 @cuda
 @pytest.mark.gpu
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
-def test_cuda_graph_replay_equals_eager_views(dtype):
+@pytest.mark.parametrize("dtype,coarse_start", [(torch.float32, ()), (torch.bfloat16, ()), (torch.float32, ((2, 2),))])
+def test_cuda_graph_replay_equals_eager_views(dtype, coarse_start):
     torch.manual_seed(0)
     model = IBMVS().cuda().eval().to(memory_format=torch.channels_last)
     model.source_chunk = 2  # two chunks of the three sources: the chunk loop is captured too
@@ -146,11 +172,13 @@ def test_cuda_graph_replay_equals_eager_views(dtype):
     dr = (torch.tensor([1.0], device="cuda"), torch.tensor([4.0], device="cuda"))
     torch.backends.cudnn.benchmark = False
     with torch.autocast("cuda", dtype=dtype, enabled=dtype != torch.float32):
-        eager = [estimate_depth(model, r, s, cams, *dr, iterations=5) for r, s in views]
+        eager = [estimate_depth(model, r, s, cams, *dr, iterations=5, coarse_start=coarse_start) for r, s in views]
         model.cuda_graphs = True
         try:
-            graphed = [estimate_depth(model, r, s, cams, *dr, iterations=5) for r, s in views]
-            assert model._graphs.captures == 1 and model._graphs.replays == 3
+            graphed = [estimate_depth(model, r, s, cams, *dr, iterations=5, coarse_start=coarse_start)
+                       for r, s in views]
+            passes = 1 + len(coarse_start)  # one graph per pass: each coarse span and the full-size rest
+            assert model._graphs.captures == passes and model._graphs.replays == 3 * passes
         finally:
             model.cuda_graphs = False
             model._graphs.clear()

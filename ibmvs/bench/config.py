@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 from ibmvs import ops
 from ibmvs.errors import InputError
-from ibmvs.model.coarse_start import check_coarse_start
+from ibmvs.model.coarse_start import CoarseStart, check_coarse_start, resolve_coarse_start
 
 DTYPES = ("auto", "float32", "bfloat16")
 SCENE_KINDS = ("room", "object")
@@ -25,9 +25,10 @@ class BenchConfig:
     iters: int = 9
     """Iterations ``T`` of the depth inference."""
 
-    coarse_start: tuple[tuple[int, int], ...] = ()
-    """The first iterations on downscaled images (``--coarse-start 2:3``, :mod:`ibmvs.model.coarse_start`);
-    ``()`` is the paper's algorithm, as ``ibmvs reconstruct --coarse-start``."""
+    coarse_start: CoarseStart = "auto"
+    """The first iterations on downscaled images (``--coarse-start 2:3``, :mod:`ibmvs.model.coarse_start`),
+    as ``ibmvs reconstruct --coarse-start`` (same default, ``auto``: by the resolution, replaced by the
+    schedule in :meth:`validate`); ``()`` is the paper's algorithm."""
 
     dtype: str = "auto"
     """``float32``, ``bfloat16`` (autocast) or ``auto`` (:func:`ibmvs.model.default_dtype`: bfloat16 on
@@ -96,6 +97,7 @@ class BenchConfig:
             raise InputError(f"--sources must be >= 1, got {self.sources}")
         if self.iters < 1:
             raise InputError(f"--iters must be >= 1, got {self.iters}")
+        self.coarse_start = resolve_coarse_start(self.coarse_start, W, H, self.iters)
         check_coarse_start(self.coarse_start, self.iters)
         if self.dtype not in DTYPES:
             raise InputError(f"--dtype must be auto, float32 or bfloat16, got {self.dtype!r}")

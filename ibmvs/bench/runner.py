@@ -25,6 +25,7 @@ from ibmvs.geometry import relative_pose
 from ibmvs.model import (IBMVS, ViewCameras, auto_image_chunk, auto_source_chunk, default_dtype, estimate_depth,
                          use_channels_last, use_compile)
 from ibmvs.model.compile import compile_networks
+from ibmvs.model.coarse_start import format_coarse_start
 
 
 def resolve_defaults(cfg: BenchConfig, device: torch.device) -> BenchConfig:
@@ -223,7 +224,7 @@ def run_bench_detailed(cfg: BenchConfig, scene: BenchScene | None = None, model:
     with ctx, _settings(cfg, model, device, warnings):
         backend = ops.resolved_backend(cfg.backend)
         log(f"bench: {cfg.resolution[0]}x{cfg.resolution[1]}, S={cfg.sources}, T={cfg.iters}"
-            + (f" (coarse start {cfg.coarse_start})" if cfg.coarse_start else "") + f", {cfg.dtype}, "
+            + f", coarse start {format_coarse_start(cfg.coarse_start)}, {cfg.dtype}, "
             f"backend {backend}, device {device}; {len(warm)} warm-up + {len(timed)} timed views")
         for r in warm:
             runner.estimate(runner.inputs(r))

@@ -4,12 +4,14 @@ Not part of the paper. A schedule ``((2, 3),)`` runs iterations ``0 .. 2`` of th
 images area-averaged to half size (intrinsics scaled alike), upsamples the hypothesis bilinearly and
 runs iterations ``3 .. T-1`` at full size from it; ``((4, 1), (2, 3))`` runs one at quarter size
 first. The step sizes ``R / 2^(t+1)`` are those of the whole run, so the empty schedule is the
-paper's algorithm. The motivation and the measurements are in benchmarks/README.md (the shipped
-weights' first decisions lose more room pixels at 640x480 than at 320x240).
+paper's algorithm. :func:`auto_coarse_start` picks a schedule by the image size (the default of
+``ibmvs reconstruct`` and ``ibmvs bench``; the library's :func:`ibmvs.model.estimate_depth` keeps the
+paper's algorithm unless asked). The motivation and the measurements are in benchmarks/README.md:
+the shipped weights' first decisions get worse as the images grow beyond the training sizes.
 """
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Literal, Sequence, Union
 
 import torch
 import torch.nn.functional as F
@@ -20,13 +22,51 @@ from ibmvs.model.network import IBMVS, DepthOutput, Features, ViewCameras
 
 #: ``(factor, iterations)`` pairs, factors decreasing: the iterations run at ``1 / factor`` size first.
 Schedule = Sequence[tuple[int, int]]
+#: A schedule, or ``"auto"``: :func:`auto_coarse_start` of the image size (the default of reconstruct and bench).
+CoarseStart = Union[Schedule, Literal["auto"]]
+
+#: :func:`auto_coarse_start`: the first decisions at a longest side of at most this many pixels ...
+AUTO_FIRST_SIDE = 512
+#: ... for images whose longest side is at least this (smaller ones: the paper's algorithm) ...
+AUTO_MIN_SIDE = 640
+#: ... and runs of at least this many iterations (the schedule takes up to four).
+AUTO_MIN_ITERATIONS = 6
 
 
-def parse_coarse_start(text: str) -> tuple[tuple[int, int], ...]:
-    """``"4:1,2:3"`` -> ``((4, 1), (2, 3))`` (``""`` -> ``()``, the plain algorithm).
+def auto_coarse_start(width: int, height: int, iterations: int) -> tuple[tuple[int, int], ...]:
+    """The coarse start for ``width x height`` images: two iterations at the first factor (2, 4 or 8)
+    that brings the longest side to at most :data:`AUTO_FIRST_SIDE`, then one at each halving down
+    to half size: 640x480 -> ``2:2``, 1600x1067 and 1984x1312 -> ``4:2,2:1``, 4000x3000 -> ``8:2,4:1,2:1``.
+
+    Chosen on validation scenes with the shipped weights, trained at 640x480 and below, whose first
+    decisions get worse as the images grow (benchmarks/README.md, "Coarse start"). ``()`` (the
+    paper's algorithm) below :data:`AUTO_MIN_SIDE` or :data:`AUTO_MIN_ITERATIONS`.
+    """
+    side = max(width, height)
+    if side < AUTO_MIN_SIDE or iterations < AUTO_MIN_ITERATIONS:
+        return ()
+    first = next((f for f in (2, 4) if side / f <= AUTO_FIRST_SIDE), 8)
+    return ((first, 2), *((f, 1) for f in (4, 2) if f < first))
+
+
+def resolve_coarse_start(spec: CoarseStart, width: int, height: int, iterations: int) -> tuple[tuple[int, int], ...]:
+    """``spec`` as a schedule: ``"auto"`` -> :func:`auto_coarse_start`, a schedule unchanged."""
+    return auto_coarse_start(width, height, iterations) if spec == "auto" else tuple(spec)
+
+
+def format_coarse_start(schedule: Schedule) -> str:
+    """``((4, 2), (2, 1))`` -> ``"4:2,2:1"``; ``()`` -> ``"none"`` (the inverse of :func:`parse_coarse_start`)."""
+    return ",".join(f"{f}:{n}" for f, n in schedule) or "none"
+
+
+def parse_coarse_start(text: str) -> CoarseStart:
+    """``"4:1,2:3"`` -> ``((4, 1), (2, 3))``; ``"none"`` or ``""`` -> ``()``, the paper's algorithm;
+    ``"auto"`` -> ``"auto"``.
 
     Raises :class:`InputError` (one line naming ``--coarse-start``) for anything else.
     """
+    if text.strip().lower() in ("auto", "none"):
+        return "auto" if text.strip().lower() == "auto" else ()
     out = []
     for part in filter(None, text.replace(" ", "").split(",")):
         try:
@@ -67,6 +107,8 @@ def coarse_start_infer(model: IBMVS, ref_images: torch.Tensor, src_images: torch
     check_coarse_start(schedule, T)
     B, S = src_images.shape[:2]
     size = ref_images.shape[-2:]
+    if model.cuda_graphs:  # each pass is a graph signature of its own: keep them all, not only the latest
+        model._graphs.keep_at_least(len(schedule) + 1)
     init, confidence, start = None, None, 0
     for factor, n in [*schedule, (1, T - sum(n for _, n in schedule))]:
         ref, src, c = ref_images, src_images, cams

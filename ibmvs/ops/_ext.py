@@ -278,9 +278,9 @@ def _check_masks(op: str, masks) -> None:
 def entropy(masks: torch.Tensor, eps: float = ENTROPY_EPS) -> torch.Tensor:
     """Compiled :func:`ibmvs.ops._torch_impl.entropy` (differentiable): ``[...] -> [...]``.
 
-    Computed in float32 (float64 for float64) and returned in the dtype of ``masks``; unlike the
-    reference evaluated in float16, the clamp bound ``1 - eps`` is applied in float32, so
-    float16 masks equal to 1 give a finite entropy.
+    Computed in float32 (float64 for float64) and returned in the dtype of ``masks``, as the
+    reference: the clamp bound ``1 - eps`` is applied in float32, so half-precision masks equal
+    to 1 give a finite entropy.
     """
     _check_masks("entropy", masks)
     return _Entropy.apply(masks, float(eps))

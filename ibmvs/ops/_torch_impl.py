@@ -58,15 +58,19 @@ def epipolar_deform_conv(
         grid = to_grid_coords(points, Hs, Ws)  # [N, H, W, K, 2]
         # behind the camera: move the samples far outside so that zero padding applies
         grid = torch.where(in_front[..., None, None], grid, torch.full_like(grid, -4.0))
-        grid = grid.to(src_feat.dtype)
+        # sampled at float32 positions even for half-precision features: a normalised coordinate in
+        # bfloat16 (8 significant bits) is off by up to Ws / 256 pixels, more than a pixel from Ws = 256 on
+        sample_dtype = torch.promote_types(src_feat.dtype, torch.float32)
+        grid = grid.to(sample_dtype)
+    feat = src_feat.to(sample_dtype)
     per_tap = N * C * H * W
     chunk = max(1, min(taps, _MAX_GATHER_ELEMENTS // max(per_tap, 1)))
     out = None
     for k0 in range(0, taps, chunk):
         k1 = min(taps, k0 + chunk)
         g = grid[:, :, :, k0:k1].reshape(N, H, W * (k1 - k0), 2)
-        sampled = F.grid_sample(src_feat, g, mode="bilinear", padding_mode="zeros", align_corners=False)
-        sampled = sampled.view(N, C, H, W, k1 - k0)
+        sampled = F.grid_sample(feat, g, mode="bilinear", padding_mode="zeros", align_corners=False)
+        sampled = sampled.view(N, C, H, W, k1 - k0).to(src_feat.dtype)
         part = torch.einsum("nchwk,ock->nohw", sampled, weight[:, :, k0:k1].to(sampled.dtype))
         out = part if out is None else out + part
     if bias is not None:
@@ -77,15 +81,18 @@ def epipolar_deform_conv(
 def entropy(masks: torch.Tensor, eps: float = ENTROPY_EPS) -> torch.Tensor:
     """Pixelwise binary entropy ``E = -(B log B + (1 - B) log(1 - B))`` (IB-MVS, Sec. 3.4).
 
-    ``B`` is clamped to ``[eps, 1 - eps]`` so that the value and its gradient stay finite.
+    ``B`` is clamped to ``[eps, 1 - eps]`` so that the value and its gradient stay finite. Half
+    precision is evaluated in float32: in bfloat16 or float16 ``1 - eps`` rounds to 1, and a
+    saturated mask (``sigmoid`` of a logit above about 6 in bfloat16) would give ``0 * log(0)``, a NaN
+    that the W-Net passes on to the hypothesis.
 
     Args:
         masks: ``[...]`` soft decisions in ``[0, 1]``.
     Returns:
         ``[...]`` entropy in nats, in the dtype of ``masks``.
     """
-    b = masks.clamp(eps, 1.0 - eps)
-    return -(b * torch.log(b) + (1.0 - b) * torch.log1p(-b))
+    b = masks.to(torch.promote_types(masks.dtype, torch.float32)).clamp(eps, 1.0 - eps)
+    return (-(b * torch.log(b) + (1.0 - b) * torch.log1p(-b))).to(masks.dtype)
 
 
 def hypothesis_update(

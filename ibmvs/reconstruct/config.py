@@ -5,7 +5,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ibmvs.errors import InputError
-from ibmvs.model.coarse_start import check_coarse_start
+from ibmvs.model.coarse_start import CoarseStart, check_coarse_start
 
 #: Default longest image side when ``max_size`` is not given, per device type. Chosen so that a
 #: run completes in reasonable time: on a 2-core CPU a 640-pixel view takes tens of seconds, on a
@@ -31,9 +31,10 @@ class ReconstructConfig:
     """Source views per reference (top by the view-selection score)."""
     iters: int = 9
     """IB-MVS iterations T."""
-    coarse_start: tuple[tuple[int, int], ...] = ()
+    coarse_start: CoarseStart = "auto"
     """The first iterations on downscaled images (:mod:`ibmvs.model.coarse_start`, ``--coarse-start 2:3``:
-    three at half size); ``()``, the default, is the paper's algorithm."""
+    three at half size); ``"auto"``, the default: by the depth-map size
+    (:func:`ibmvs.model.coarse_start.auto_coarse_start`); ``()`` is the paper's algorithm."""
     depth_range: tuple[float, float] | None = None
     """Override of every view's depth range (MIN, MAX); default from the sparse points."""
     device: str = "auto"
@@ -74,7 +75,8 @@ class ReconstructConfig:
             raise InputError(f"--num-src must be >= 1, got {self.num_src}")
         if self.iters < 1:
             raise InputError(f"--iters must be >= 1, got {self.iters}")
-        check_coarse_start(self.coarse_start, self.iters)
+        if self.coarse_start != "auto":
+            check_coarse_start(self.coarse_start, self.iters)
         if self.max_size is not None and self.max_size < 32:
             raise InputError(f"--max-size must be >= 32 pixels, got {self.max_size}")
         if self.dtype not in ("auto", "float32", "bfloat16"):

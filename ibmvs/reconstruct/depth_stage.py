@@ -9,7 +9,7 @@ import torch
 
 from ibmvs.geometry import relative_pose
 from ibmvs.model import IBMVS, Features, ViewCameras, auto_source_chunk, pad_to_multiple, use_channels_last
-from ibmvs.model.coarse_start import Schedule, coarse_start_infer, schedule_multiple
+from ibmvs.model.coarse_start import CoarseStart, coarse_start_infer, resolve_coarse_start, schedule_multiple
 from ibmvs.reconstruct.views import WorkView
 
 #: Peak bytes per (padded) pixel and source view of one view's inference (for the sources that
@@ -54,9 +54,11 @@ class DepthEstimator:
     """Runs IB-MVS per reference view; each image's FPN features are computed once (LRU cache)."""
 
     def __init__(self, model: IBMVS, views: list[WorkView], device: torch.device, dtype: str, cache_size: int,
-                 coarse_start: Schedule = ()):
+                 coarse_start: CoarseStart = (), iters: int | None = None):
         self.model, self.views, self.device = model, views, device
-        self.coarse_start = tuple(coarse_start)  # the first iterations on downscaled images
+        # the first iterations on downscaled images; "auto": by the largest view and `iters` (default: the model's T)
+        self.coarse_start = resolve_coarse_start(coarse_start, max(v.size[0] for v in views),
+                                                 max(v.size[1] for v in views), iters or model.cfg.iterations)
         self.autocast_dtype = torch.bfloat16 if dtype == "bfloat16" else None
         stride = model.cfg.stride * schedule_multiple(self.coarse_start)
         self.padded = (max(-(-v.size[1] // stride) * stride for v in views),

@@ -23,6 +23,7 @@ from ibmvs.io.dense import write_dense_map
 from ibmvs.io.ply import write_point_cloud, write_vis
 from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, default_dtype, load_model, use_compile
 from ibmvs.model.compile import compile_networks
+from ibmvs.model.coarse_start import format_coarse_start
 from ibmvs.reconstruct.config import DEFAULT_MAX_SIZE, ReconstructConfig
 from ibmvs.reconstruct.depth_stage import DepthEstimator, available_bytes, estimate_view_bytes
 from ibmvs.reconstruct.previews import write_confidence_preview, write_depth_preview
@@ -237,7 +238,9 @@ def _prepare_views(cfg: ReconstructConfig, dctx: distributed.DistContext, inp: _
     with dctx.guard("preparing the working views", record):  # ... that the other ranks then reuse
         if not dctx.is_main:
             views = make_work_views(inp.scene, ws.root, max_size)
-    estimator = DepthEstimator(inp.model, views, inp.device, cfg.dtype, cfg.feature_cache, cfg.coarse_start)
+    estimator = DepthEstimator(inp.model, views, inp.device, cfg.dtype, cfg.feature_cache, cfg.coarse_start, cfg.iters)
+    log(f"coarse start: {format_coarse_start(estimator.coarse_start)}"
+        + (" (auto, by the depth-map size; --coarse-start none runs the paper's algorithm)" if cfg.coarse_start == "auto" else ""))
     with dctx.guard("writing the workspace", record):
         part = dctx.shard(range(len(views)))  # the depth-map-resolution images, in blocks over the ranks
         ws.write_images([views[i] for i in part], lambda k: estimator.image(part[k]))
@@ -247,6 +250,7 @@ def _prepare_views(cfg: ReconstructConfig, dctx: distributed.DistContext, inp: _
             atomic_write_text(ws.root / "ibmvs_config.json", json.dumps(
                 {"ibmvs_version": __version__, "config": cfg.to_dict(), "max_size": max_size,
                  "device": str(inp.device), "world_size": dctx.world_size,
+                 "coarse_start": [list(x) for x in estimator.coarse_start],
                  "backend": ops.resolved_backend(cfg.backend), "fusion": inp.fusion.__dict__,
                  "weights": str(inp.weights)}, indent=1, default=str))
     return _Work(ws, views, estimator, record)
@@ -259,7 +263,8 @@ def _estimate_depths(cfg: ReconstructConfig, dctx: distributed.DistContext, inp:
     views, plan = work.views, inp.plan
     weights_id = _file_digest(inp.weights)
     d_ranges = [tuple(float(x) for x in plan.depth.ranges[i]) for i in range(len(views))]
-    coarse = {"coarse_start": [list(x) for x in cfg.coarse_start]} if cfg.coarse_start else {}  # old keys stay valid
+    schedule = work.estimator.coarse_start  # as run ("auto" resolved), so the same schedule resumes either way
+    coarse = {"coarse_start": [list(x) for x in schedule]} if schedule else {}  # old keys stay valid
     keys = [{"weights": weights_id, "iters": cfg.iters, **coarse, "sources": [views[s].name for s in plan.sources[i]],
              "depth_range": list(d_ranges[i]), "size": list(v.size), "dtype": cfg.dtype,
              "K": np.round(v.K, 9).tolist()} for i, v in enumerate(views)]

@@ -8,11 +8,10 @@ launches kernel by kernel, and the GPU runs them back to back.
 Policy (:class:`InferGraphs`): a call *signature* (the inputs' shapes, strides, dtypes and device,
 plus the settings that change which kernels run) seen for the first time runs eagerly; seen a
 second time it is captured and from then on replayed. Only the latest captured signature is kept
-(the latest :attr:`InferGraphs.capacity`, for a view that runs in several passes, each a signature of
-its own: the coarse start), because a graph keeps its memory pool (about one eager view's peak)
-reserved while it lives. A
-capture that fails (an op that synchronises with the host, say) is reported once and that
-signature runs eagerly from then on.
+(the latest :attr:`InferGraphs.capacity` ones for a view that runs in several passes, each a
+signature of its own: the coarse start), because a graph keeps its memory pool (about one eager
+view's peak) reserved while it lives. A capture that fails (an op that synchronises with the host,
+say) is reported once and that signature runs eagerly from then on.
 """
 from __future__ import annotations
 

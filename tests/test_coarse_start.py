@@ -38,7 +38,7 @@ def test_auto_coarse_start_by_image_size():
     for side in range(640, 9000, 37):
         schedule = auto_coarse_start(side, side // 2, 6)
         first, n = schedule[0]
-        assert n == 2 and side / first <= AUTO_FIRST_SIDE or first == 8  # the first decisions at <= 512 px
+        assert n == 2 and (side / first <= AUTO_FIRST_SIDE or first == 8)  # the first decisions at <= 512 px
         assert first == 2 or side / (first // 2) > AUTO_FIRST_SIDE  # ... with the smallest such factor
         assert [f for f, _ in schedule] == [first >> k for k in range(len(schedule))] and schedule[-1][0] == 2
         check_coarse_start(schedule, 6)  # leaves full-size iterations

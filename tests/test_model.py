@@ -622,8 +622,8 @@ def test_graph_path_passes_the_span_through(monkeypatch):
     calls = []
 
     class Recorder:
-        def run(self, fn, inputs, extra=()):
-            calls.append(extra)
+        def run(self, fn, inputs, extra=(), slot=None):
+            calls.append((extra, slot))
             return fn(*inputs)
 
     monkeypatch.setattr(network, "graphs_supported", lambda x: True)
@@ -633,6 +633,6 @@ def test_graph_path_passes_the_span_through(monkeypatch):
         rest = model.infer(ref, src, cams, d_min, d_max, 5, start=2, init=first.inv_depth)
         model.cuda_graphs = False
         eager = model.infer(ref, src, cams, d_min, d_max, 5, start=2, init=first.inv_depth)
-    assert [c[:4] for c in calls] == [(5, 0, 2, True), (5, 2, 5, False)]
+    assert [(extra[:4], slot) for extra, slot in calls] == [((5, 0, 2, True), (0, 2)), ((5, 2, 5, False), (2, 5))]
     torch.testing.assert_close(rest.inv_depth, eager.inv_depth, rtol=0, atol=0)
     torch.testing.assert_close(rest.confidence, eager.confidence, rtol=0, atol=0)

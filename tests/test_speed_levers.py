@@ -85,7 +85,7 @@ def test_graphs_capture_at_second_sight_and_keep_only_the_latest():
     g.run(fn, [z, z])
     assert g.captures == 1
     g.run(fn, [z, z])
-    assert g.captures == 2 and list(g.graphs) == [signature([z, z])]
+    assert g.captures == 2 and list(g.graphs) == [None] and g.graphs[None].key == signature([z, z])
     g.run(fn, [x, y])  # the first signature's graph is gone: seen twice before, so captured again
     assert g.captures == 3
     # a different `extra` setting is a different signature
@@ -97,30 +97,27 @@ def test_graphs_capture_at_second_sight_and_keep_only_the_latest():
     assert (g.captures, g.replays) == (0, 0)
 
 
-def test_graphs_kept_for_every_pass_of_a_view_replay_without_recapture():
-    """A view in two passes (the coarse start) alternates two signatures: with one graph kept each
-    pass would be captured anew at every view; with two kept, both are captured once."""
-    g = _FakeGraphs()
+def test_graphs_kept_per_slot_replay_the_passes_of_a_view_without_recapture():
+    """A view in two passes (the coarse start) alternates two signatures: in one slot each pass is
+    captured anew at every view; in a slot each (as IBMVS.infer keys them by span), both once."""
     small, large = [torch.ones(2), torch.ones(2)], [torch.ones(3), torch.ones(3)]
     fn = lambda a, b: (a + b,)  # noqa: E731
-    g.keep_at_least(2)
-    for _ in range(5):
-        g.run(fn, small)
-        g.run(fn, large)
-    assert (g.captures, g.replays) == (2, 8)
-    assert list(g.graphs) == [signature(small), signature(large)]  # the least recently used first
-    g.keep_at_least(1)  # never lowers the capacity
-    assert g.capacity == 2
-    third = [torch.ones(4), torch.ones(4)]
-    g.run(fn, third), g.run(fn, third)  # a third signature evicts the least recently used (small)
-    assert set(g.graphs) == {signature(large), signature(third)}
-    g.clear()
-    assert g.capacity == 1
-    one = _FakeGraphs()  # the default: one graph, so the alternation recaptures at every sight
+    one = _FakeGraphs()
     for _ in range(5):
         one.run(fn, small)
         one.run(fn, large)
-    assert (one.captures, one.replays) == (8, 8)
+    assert (one.captures, one.replays) == (8, 8)  # from the second view on, every pass recaptured
+    g = _FakeGraphs()
+    for _ in range(5):
+        g.run(fn, small, slot=(0, 2))
+        g.run(fn, large, slot=(2, 5))
+    assert (g.captures, g.replays) == (2, 8)
+    assert {s: e.key for s, e in g.graphs.items()} == {(0, 2): signature(small), (2, 5): signature(large)}
+    third = [torch.ones(4), torch.ones(4)]
+    g.run(fn, third, slot=(0, 2)), g.run(fn, third, slot=(0, 2))  # a new size replaces its slot's graph only
+    assert {s: e.key for s, e in g.graphs.items()} == {(0, 2): signature(third), (2, 5): signature(large)}
+    g.clear()
+    assert not g.graphs
 
 
 def test_graph_capture_failure_falls_back_to_eager_with_one_warning():
@@ -177,7 +174,7 @@ def test_cuda_graph_replay_equals_eager_views(dtype, coarse_start):
         try:
             graphed = [estimate_depth(model, r, s, cams, *dr, iterations=5, coarse_start=coarse_start)
                        for r, s in views]
-            passes = 1 + len(coarse_start)  # one graph per pass: each coarse span and the full-size rest
+            passes = 1 + len(coarse_start)  # one graph per pass: each coarse span and the full-size rest, kept side by side
             assert model._graphs.captures == passes and model._graphs.replays == 3 * passes
         finally:
             model.cuda_graphs = False

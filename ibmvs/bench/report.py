@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 
 from ibmvs.bench.profiling import STAGES
+from ibmvs.model.coarse_start import format_coarse_start
 
 
 def _fmt(x, spec=".1f", unit="") -> str:
@@ -22,7 +23,7 @@ def format_report(report: dict) -> str:
     lines = [w for w in report["warnings"]]
     lines += [
         f"ibmvs bench  {c['resolution'][0]}x{c['resolution'][1]}  S={c['sources']}  T={c['iters']}"
-        + (f" coarse-start={','.join(f'{f}:{n}' for f, n in c['coarse_start'])}" if c.get("coarse_start") else "")
+        + (f" coarse-start={format_coarse_start(c['coarse_start'])}" if c.get("coarse_start") else "")
         + f"  {report['dtype']}  "
         f"backend={report['backend']}  device={d['device']} ({d.get('name', '')})",
         f"scene        {report['scene']['kind']}, {report['scene']['views']} views, seed {report['scene']['seed']}, "

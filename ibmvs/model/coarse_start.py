@@ -65,8 +65,9 @@ def parse_coarse_start(text: str) -> CoarseStart:
 
     Raises :class:`InputError` (one line naming ``--coarse-start``) for anything else.
     """
-    if text.strip().lower() in ("auto", "none"):
-        return "auto" if text.strip().lower() == "auto" else ()
+    word = text.strip().lower()
+    if word in ("auto", "none"):
+        return "auto" if word == "auto" else ()
     out = []
     for part in filter(None, text.replace(" ", "").split(",")):
         try:
@@ -107,8 +108,6 @@ def coarse_start_infer(model: IBMVS, ref_images: torch.Tensor, src_images: torch
     check_coarse_start(schedule, T)
     B, S = src_images.shape[:2]
     size = ref_images.shape[-2:]
-    if model.cuda_graphs:  # each pass is a graph signature of its own: keep them all, not only the latest
-        model._graphs.keep_at_least(len(schedule) + 1)
     init, confidence, start = None, None, 0
     for factor, n in [*schedule, (1, T - sum(n for _, n in schedule))]:
         ref, src, c = ref_images, src_images, cams

@@ -7,16 +7,16 @@ launches kernel by kernel, and the GPU runs them back to back.
 
 Policy (:class:`InferGraphs`): a call *signature* (the inputs' shapes, strides, dtypes and device,
 plus the settings that change which kernels run) seen for the first time runs eagerly; seen a
-second time it is captured and from then on replayed. Only the latest captured signature is kept
-(the latest :attr:`InferGraphs.capacity` ones for a view that runs in several passes, each a
-signature of its own: the coarse start), because a graph keeps its memory pool (about one eager
-view's peak) reserved while it lives. A capture that fails (an op that synchronises with the host,
-say) is reported once and that signature runs eagerly from then on.
+second time it is captured and from then on replayed. Only the latest captured signature of each
+*slot* is kept, because a graph keeps its memory pool (about one eager view's peak) reserved while
+it lives; :meth:`IBMVS.infer` uses the span of iterations as the slot, so a view that runs in
+several passes (the coarse start) keeps one graph per pass. A capture that fails (an op that
+synchronises with the host, say) is reported once and that signature runs eagerly from then on.
 """
 from __future__ import annotations
 
 import warnings
-from collections import Counter, OrderedDict
+from collections import Counter
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -41,9 +41,9 @@ class _Graph:
 
 
 class InferGraphs:
-    """Capture-on-second-sight cache of the latest :attr:`capacity` CUDA graphs (see the module docstring).
+    """Capture-on-second-sight cache of the latest CUDA graph per slot (see the module docstring).
 
-    ``run(fn, inputs, extra)`` returns ``fn(*inputs)`` (a tuple of tensors): eagerly, or by
+    ``run(fn, inputs, extra, slot)`` returns ``fn(*inputs)`` (a tuple of tensors): eagerly, or by
     replaying the graph of ``fn`` captured for the signature of ``inputs`` and ``extra``. ``fn``
     must depend on nothing but ``inputs`` and what ``extra`` names, and must not synchronise
     with the host. The returned tensors are fresh copies (later replays do not overwrite them).
@@ -52,44 +52,38 @@ class InferGraphs:
     def __init__(self):
         self.seen: Counter = Counter()
         self.failed: set = set()
-        self.graphs: OrderedDict[tuple, _Graph] = OrderedDict()  # the least recently used first
-        self.capacity = 1
+        self.graphs: dict = {}  # slot -> its latest captured graph
         self.captures = 0  # graphs captured so far (for tests and reports)
         self.replays = 0
 
     def clear(self, counts: bool = False) -> None:
-        """Drop the captured graphs (and their memory pools), forget the signatures seen and keep one
-        graph again; ``counts``: also zero :attr:`captures` and :attr:`replays`."""
+        """Drop the captured graphs (and their memory pools) and forget the signatures seen; ``counts``:
+        also zero :attr:`captures` and :attr:`replays`."""
         self.graphs.clear()
-        self.capacity = 1
         self.seen.clear()
         self.failed.clear()
         if counts:
             self.captures = self.replays = 0
 
-    def keep_at_least(self, n: int) -> None:
-        """Keep the latest ``n`` graphs (or more, if :attr:`capacity` is larger already)."""
-        self.capacity = max(self.capacity, n)
-
-    def run(self, fn: Callable[..., tuple], inputs: Sequence[torch.Tensor], extra: tuple = ()) -> tuple:
+    def run(self, fn: Callable[..., tuple], inputs: Sequence[torch.Tensor], extra: tuple = (),
+            slot=None) -> tuple:
         key = signature(inputs, extra)
-        if key in self.graphs:
-            self.graphs.move_to_end(key)
-            return self._replay(self.graphs[key], inputs)
+        entry = self.graphs.get(slot)
+        if entry is not None and entry.key == key:
+            return self._replay(entry, inputs)
         self.seen[key] += 1
         if self.seen[key] < 2 or key in self.failed:
             return fn(*inputs)
-        while len(self.graphs) >= self.capacity:  # release the oldest graph's pool before capturing a new one
-            self.graphs.popitem(last=False)
+        self.graphs.pop(slot, None)  # release the slot's previous graph and its pool before capturing a new one
         try:
-            self.graphs[key] = self._capture(key, fn, inputs)
+            self.graphs[slot] = self._capture(key, fn, inputs)
         except RuntimeError as err:  # e.g. "operation not permitted when stream is capturing"
             self.failed.add(key)
             warnings.warn(f"CUDA graph capture failed, this view size runs eagerly: {str(err).splitlines()[0]}")
             if inputs[0].is_cuda:
                 torch.cuda.synchronize(inputs[0].device)
             return fn(*inputs)
-        return self._replay(self.graphs[key], inputs)
+        return self._replay(self.graphs[slot], inputs)
 
     def _capture(self, key: tuple, fn: Callable[..., tuple], inputs: Sequence[torch.Tensor]) -> _Graph:
         static = [x.clone() for x in inputs]

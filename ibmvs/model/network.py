@@ -270,7 +270,7 @@ class IBMVS(nn.Module):
 
         settings = (T, start, stop, init is None, self.source_chunk, ops.resolved_backend(), ops.kernel_switches(),
                     self.training)
-        return DepthOutput(*self._graphs.run(run, inputs, settings))
+        return DepthOutput(*self._graphs.run(run, inputs, settings, slot=(start, stop)))  # a graph per span
 
     def iterate(self, ref: Features, src: Features, cams: ViewCameras, depth_min: torch.Tensor,
                 depth_max: torch.Tensor, T: int, return_history: bool = False, start: int = 0,

@@ -2,6 +2,7 @@
 
     python benchmarks/validate_weights.py CKPT [CKPT ...] [--fusion mean|wnet] [--size WxH] [--trace]
         [--scenes N] [--first-seed S] [--device cpu|cuda] [--sharpen K] [--coarse-start ";2:3;2:4"]
+        [--dtype float32|bfloat16]
 
 Seeds 500-502 per kind (``--first-seed S --scenes N``: S .. S+N-1) lie in the validation range (0-999)
 that training never uses. Each scene has 5 views at 128x96 (``--size``); view 0 is the reference, views 1-4 the sources
@@ -13,7 +14,9 @@ experiment, not an inference option: the update (Eq. 2) uses ``sigmoid(K logit(B
 masks ``B`` (``K = inf``: hard decisions, ``B > 0.5``); the W-Net still sees the entropy of ``B``.
 ``--coarse-start`` takes schedules separated by ``;`` (:mod:`ibmvs.model.coarse_start`, ``""`` = the
 paper's algorithm) and prints one line per checkpoint and schedule, with the schedule in it; its
-trace holds the full-size iterations only.
+trace holds the full-size iterations only. ``--dtype bfloat16`` runs the network under bfloat16
+autocast, as ``ibmvs reconstruct`` does on CUDA by default (float32, the default here, is what every
+record of this script before 2026-12-25 used).
 """
 from __future__ import annotations
 
@@ -54,7 +57,9 @@ FIRST_SEED = 500
 @click.option("--coarse-start", "coarse_starts", default=None,
               help="Schedules FACTOR:N[,...] separated by ';', each run ('' or none = the paper's algorithm, "
                    "auto = reconstruct's default for --size).")
-def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen, coarse_starts):
+@click.option("--dtype", type=click.Choice(["float32", "bfloat16"]), default="float32", show_default=True,
+              help="bfloat16: the network under autocast, as reconstruct on CUDA.")
+def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen, coarse_starts, dtype):
     if first_seed + scenes > 1000:
         raise click.UsageError(f"--first-seed {first_seed} --scenes {scenes} leaves the validation seeds 0-999")
     if device.startswith("cuda") and not torch.cuda.is_available():
@@ -77,7 +82,8 @@ def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen, 
                        for seed in seeds] for kind in ("object", "room")}
     setting = (f"seeds {seeds[0]}-{seeds[-1]} per kind (validation range), {width}x{height}, reference view 0, "
                "S=4 (views 1-4), T=8, GT depth range [0.95 min, 1.05 max]"
-               + ("" if sharpen is None else f"; update masks sharpened, K = {sharpen}"))
+               + ("" if sharpen is None else f"; update masks sharpened, K = {sharpen}")
+               + ("" if dtype == "float32" else f"; {dtype} autocast; backend {ibmvs.ops.resolved_backend()}"))
     for checkpoint in checkpoints:
         model = load_model(checkpoint, device)
         if fusion != "checkpoint":
@@ -87,7 +93,8 @@ def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen, 
             if coarse_starts is not None:
                 result["coarse_start"] = ",".join(f"{f}:{n}" for f, n in schedule)  # "" = the paper's
             for kind, kind_scenes in rendered.items():
-                result[kind] = evaluate(model, kind_scenes, trace, device, schedule)
+                with torch.autocast(torch.device(device).type, torch.bfloat16, enabled=dtype == "bfloat16"):
+                    result[kind] = evaluate(model, kind_scenes, trace, device, schedule)
             result["setting"] = setting
             click.echo(json.dumps(result))
 

@@ -66,7 +66,7 @@ def test_shipped_weights_reconstruct_better_than_untrained(tmp_path_factory, tmp
     Both run with the shipped weights' settings (W-Net fusion, S = 2, T = 8, ETH3D high-res
     fusion preset) on a fixed 5-view object scene at 192x144 (the shipped weights were trained at
     320x256, then 640x480; at 96x72 they are no better than chance). Measured on the development machine (CPU,
-    torch 2.13): shipped 0.572 (the weights before: 0.567, 0.560, 0.564, 0.574, 0.568, 0.570, 0.573, 0.558, 0.569, 0.599, 0.537, 0.488; those of 2026-12-17: 0.394), untrained
+    torch 2.13): shipped 0.560 (the weights before: 0.572, 0.567, 0.560, 0.564, 0.574, 0.568, 0.570, 0.573, 0.558, 0.569, 0.599, 0.537, 0.488; those of 2026-12-17: 0.394), untrained
     (seed 0) 0.171, the earlier CPU-trained weights 0.327.
     """
     assert DEFAULT_WEIGHTS.is_file(), "the package must ship trained default weights"
@@ -85,7 +85,7 @@ def test_shipped_weights_reconstruct_better_than_untrained(tmp_path_factory, tmp
     assert f_trained >= F_SCORE_THRESHOLD > f_untrained, (f_trained, f_untrained)
 
 
-#: Between the measured F-scores of the shipped (0.572) and an untrained (0.171) network.
+#: Between the measured F-scores of the shipped (0.560) and an untrained (0.171) network.
 F_SCORE_THRESHOLD = 0.30
 
 
@@ -341,9 +341,12 @@ def test_cuda_reconstruct_matches_cpu(tiny_scene, random_weights, tmp_path):
         assert np.isfinite(d).all() and (d > 0).mean() > 0.5
 
 
-@pytest.mark.parametrize("chunk_pixels", [None, 160 * 128], ids=["all_sources", "one_source_per_batch"])
-def test_memory_estimate_bounds_the_traced_peak(chunk_pixels, monkeypatch):
-    """estimate_view_bytes is an upper bound of one view's traced tensor peak, and a tight one."""
+@pytest.mark.parametrize("chunk_pixels,coarse_start", [(None, ()), (160 * 128, ()), (None, ((2, 2),)),
+                                                       (None, ((4, 1), (2, 1)))],
+                         ids=["all_sources", "one_source_per_batch", "coarse_2x2", "coarse_4x1_2x1"])
+def test_memory_estimate_bounds_the_traced_peak(chunk_pixels, coarse_start, monkeypatch):
+    """estimate_view_bytes is an upper bound of one view's traced tensor peak, and a tight one, also
+    with a coarse start (whose downscaled features the cache keeps too)."""
     import ibmvs.model.inference as inference
     from ibmvs.geometry import intrinsic_matrix
     from ibmvs.memtrace import trace_peak
@@ -357,11 +360,13 @@ def test_memory_estimate_bounds_the_traced_peak(chunk_pixels, monkeypatch):
     views = [WorkView(f"v{i}", Path("unused"), (W, H), (W, H), K, np.eye(3), np.array([0.1 * i, 0, 0]))
              for i in range(S + 1)]
     torch.manual_seed(0)
-    est = DepthEstimator(IBMVS().eval(), views, torch.device("cpu"), "float32", cache_size=S + 1)
+    est = DepthEstimator(IBMVS().eval(), views, torch.device("cpu"), "float32", cache_size=S + 1,
+                         coarse_start=coarse_start)
     est.images = {i: torch.rand(3, H, W) for i in range(S + 1)}  # in memory: no image files
-    _, trace = trace_peak(est.estimate, 0, list(range(1, S + 1)), (1.0, 10.0), 2)
+    _, trace = trace_peak(est.estimate, 0, list(range(1, S + 1)), (1.0, 10.0), 4)
     assert trace.peak_region.startswith("ibmvs.")
-    need = estimate_view_bytes(W, H, S, "float32", S + 1)
+    Hp, Wp = est.padded  # 192x128 with a factor of 4 (the grid is padded to 16 x 4), as _fit_memory pads
+    need = estimate_view_bytes(Wp, Hp, S, "float32", S + 1, coarse_start)
     assert trace.peak_bytes <= need <= 1.3 * trace.peak_bytes, (need, trace.peak_bytes)
 
 
@@ -413,6 +418,36 @@ def test_depth_stage_coarse_start_is_estimate_depths():
                          torch.tensor([1.0]), torch.tensor([10.0]), T, coarse_start=schedule)
     np.testing.assert_allclose(depth, ref.depth[0, 0].numpy(), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(conf, ref.confidence[0, 0].numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_depth_stage_caches_the_coarse_features_per_image_and_factor(monkeypatch):
+    """With a coarse start every image is encoded once per size (its own and each factor's), as the
+    full-size features always were: a second view on the same images encodes nothing new, and its
+    depth is what a fresh estimator gives."""
+    from ibmvs.reconstruct.depth_stage import DepthEstimator
+    from ibmvs.reconstruct.views import WorkView
+
+    W, H, S, T, schedule = 64, 64, 2, 4, ((4, 1), (2, 1))
+    K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
+    views = [WorkView(f"v{i}", Path("unused"), (W, H), (W, H), K, np.eye(3), np.array([0.1 * i, 0, 0]))
+             for i in range(S + 1)]
+    torch.manual_seed(0)
+    model = IBMVS(ModelConfig(features=(8, 4, 2))).eval()
+    images = {i: torch.rand(3, H, W) for i in range(S + 1)}
+    encoded = []
+    encode = model.encode
+    monkeypatch.setattr(model, "encode", lambda x: encoded.append(tuple(x.shape[-2:])) or encode(x))
+    est = DepthEstimator(model, views, torch.device("cpu"), "float32", cache_size=S + 1, coarse_start=schedule)
+    est.images = dict(images)
+    first = est.estimate(0, [1, 2], (1.0, 10.0), T)
+    assert sorted(encoded) == sorted([(16, 16), (32, 32), (64, 64)] * (S + 1))  # 3 images x 3 sizes, one each
+    encoded.clear()
+    est.estimate(1, [0, 2], (1.0, 10.0), T)
+    assert encoded == []
+    fresh = DepthEstimator(model, views, torch.device("cpu"), "float32", cache_size=S + 1, coarse_start=schedule)
+    fresh.images = dict(images)
+    again = fresh.estimate(0, [1, 2], (1.0, 10.0), T)
+    np.testing.assert_array_equal(first[0], again[0])
 
 
 def test_reconstruct_with_coarse_start(tiny_scene, random_weights, tmp_path):

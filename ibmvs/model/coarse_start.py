@@ -11,7 +11,7 @@ the shipped weights' first decisions get worse as the images grow beyond the tra
 """
 from __future__ import annotations
 
-from typing import Literal, Sequence, Union
+from typing import Callable, Literal, Sequence, Union
 
 import torch
 import torch.nn.functional as F
@@ -96,36 +96,50 @@ def schedule_multiple(schedule: Schedule) -> int:
 
 def coarse_start_infer(model: IBMVS, ref_images: torch.Tensor, src_images: torch.Tensor, cams: ViewCameras,
                        depth_min: torch.Tensor, depth_max: torch.Tensor, iterations: int | None,
-                       schedule: Schedule, return_history: bool = False,
-                       full_features: tuple[Features, Features] | None = None) -> DepthOutput:
+                       schedule: Schedule, return_history: bool = False) -> DepthOutput:
     """Depth of ``ref_images [B, 3, H, W]`` from ``src_images [B, S, 3, H, W]`` with ``schedule``.
 
-    ``H, W``: multiples of the stride times :func:`schedule_multiple`. The confidence is the sum of the
-    passes' shares (coarse ones upsampled); the history, if asked, holds the full-size iterations only.
-    ``full_features``: the FPN features of ``(ref_images, src_images flattened)``, if already at hand.
+    ``H, W``: multiples of the stride times :func:`schedule_multiple`. Each pass encodes its images
+    (area-averaged ``factor`` times); :func:`coarse_start_passes` takes the features from elsewhere.
+    """
+    B, S = src_images.shape[:2]
+
+    def encode(factor: int) -> tuple[Features, Features]:
+        ref, src = ref_images, src_images.flatten(0, 1)
+        if factor > 1:
+            ref, src = F.avg_pool2d(ref, factor), F.avg_pool2d(src, factor)
+        feats = model.encode(torch.cat([ref, src], 0))
+        return Features([x[:B] for x in feats.levels]), Features([x[B:] for x in feats.levels])
+
+    return coarse_start_passes(model, encode, ref_images.shape[-2:], cams, depth_min, depth_max, iterations,
+                               schedule, return_history)
+
+
+def coarse_start_passes(model: IBMVS, features: Callable[[int], tuple[Features, Features]], size: tuple[int, int],
+                        cams: ViewCameras, depth_min: torch.Tensor, depth_max: torch.Tensor, iterations: int | None,
+                        schedule: Schedule, return_history: bool = False) -> DepthOutput:
+    """The passes of ``schedule`` on the features ``features(factor)`` returns: ``(reference, sources)``
+    as :meth:`IBMVS.infer` takes them, of the images area-averaged ``factor`` times (1: full size,
+    ``size = (H, W)``; e.g. from a cache, as ``ibmvs reconstruct`` keeps one per image and factor).
+
+    The confidence is the sum of the passes' shares (coarse ones upsampled); the history, if asked,
+    holds the full-size iterations only.
     """
     T = iterations or model.cfg.iterations
     check_coarse_start(schedule, T)
-    B, S = src_images.shape[:2]
-    size = ref_images.shape[-2:]
+    H, W = size
     init, confidence, start = None, None, 0
     for factor, n in [*schedule, (1, T - sum(n for _, n in schedule))]:
-        ref, src, c = ref_images, src_images, cams
+        c = cams
         if factor > 1:
-            ref = F.avg_pool2d(ref_images, factor)
-            src = F.avg_pool2d(src_images.flatten(0, 1), factor).unflatten(0, (B, S))
             c = ViewCameras(scale_intrinsics(cams.K_ref, 1 / factor), scale_intrinsics(cams.K_src, 1 / factor),
                             cams.R, cams.t)
         if init is not None:
-            init = F.interpolate(init, size=ref.shape[-2:], mode="bilinear", align_corners=False)
-        if factor == 1 and full_features is not None:
-            ref_f, src_f = full_features
-        else:
-            feats = model.encode(torch.cat([ref, src.flatten(0, 1)], 0))
-            ref_f, src_f = Features([x[:B] for x in feats.levels]), Features([x[B:] for x in feats.levels])
+            init = F.interpolate(init, size=(H // factor, W // factor), mode="bilinear", align_corners=False)
+        ref_f, src_f = features(factor)
         out = model.infer(ref_f, src_f, c, depth_min, depth_max, T, return_history and factor == 1, start=start,
                           stop=start + n, init=init)
-        share = out.confidence if factor == 1 else F.interpolate(out.confidence, size=size, mode="bilinear",
+        share = out.confidence if factor == 1 else F.interpolate(out.confidence, size=(H, W), mode="bilinear",
                                                                  align_corners=False)
         confidence = share if confidence is None else confidence + share
         init, start = out.inv_depth, start + n

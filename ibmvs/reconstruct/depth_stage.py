@@ -6,10 +6,12 @@ from collections import OrderedDict
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from ibmvs.geometry import relative_pose
 from ibmvs.model import IBMVS, Features, ViewCameras, auto_source_chunk, pad_to_multiple, use_channels_last
-from ibmvs.model.coarse_start import CoarseStart, coarse_start_infer, resolve_coarse_start, schedule_multiple
+from ibmvs.model.coarse_start import (CoarseStart, Schedule, coarse_start_passes, resolve_coarse_start,
+                                      schedule_multiple)
 from ibmvs.reconstruct.views import WorkView
 
 #: Peak bytes per (padded) pixel and source view of one view's inference (for the sources that
@@ -23,14 +25,19 @@ BYTES_PER_PIXEL_SOURCE = {"float32": 740, "bfloat16": 380}
 BYTES_PER_PIXEL_REF = {"float32": 430, "bfloat16": 220}
 
 
-def estimate_view_bytes(width: int, height: int, num_src: int, dtype: str, cached_images: int) -> int:
+def estimate_view_bytes(width: int, height: int, num_src: int, dtype: str, cached_images: int,
+                        coarse_start: Schedule = ()) -> int:
     """Rough peak memory of one view's depth estimation at ``width x height`` (padded).
 
     The activations scale with the sources that run at once (:func:`auto_source_chunk`, as
-    :meth:`DepthEstimator.estimate` sets it), the cached features with the images.
+    :meth:`DepthEstimator.estimate` sets it, for every pass), the cached features with the images;
+    with a coarse start (a resolved schedule) each image also keeps the features of its downscaled
+    copies, ``1 / factor^2`` of the full ones each. The coarse passes' activations are smaller than
+    the full pass's, which runs last.
     """
     px = width * height
-    feature_bytes = px * (8 + 16 / 4 + 32 / 16) * (4 if dtype == "float32" else 2)
+    sizes = 1 + sum(1 / factor**2 for factor, _ in coarse_start)
+    feature_bytes = px * (8 + 16 / 4 + 32 / 16) * (4 if dtype == "float32" else 2) * sizes
     at_once = auto_source_chunk(height, width, num_src)
     return int(px * (at_once * BYTES_PER_PIXEL_SOURCE[dtype] + BYTES_PER_PIXEL_REF[dtype]) + cached_images * feature_bytes)
 
@@ -51,7 +58,8 @@ def available_bytes(device: torch.device) -> int:
 
 
 class DepthEstimator:
-    """Runs IB-MVS per reference view; each image's FPN features are computed once (LRU cache)."""
+    """Runs IB-MVS per reference view; each image's FPN features are computed once (LRU cache), with a
+    coarse start also those of its downscaled copies (one entry per image and factor)."""
 
     def __init__(self, model: IBMVS, views: list[WorkView], device: torch.device, dtype: str, cache_size: int,
                  coarse_start: CoarseStart = (), iters: int | None = None):
@@ -65,8 +73,8 @@ class DepthEstimator:
                        max(-(-v.size[0] // stride) * stride for v in views))
         self.memory_format = torch.channels_last if use_channels_last(device) else torch.contiguous_format
         model.to(memory_format=self.memory_format)
-        self.cache: OrderedDict[int, Features] = OrderedDict()
-        self.cache_size = max(cache_size, 1)
+        self.cache: OrderedDict[tuple[int, int], Features] = OrderedDict()  # (image, factor) -> features
+        self.cache_size = max(cache_size, 1) * (len(self.coarse_start) + 1)  # images times the sizes of each
         self.images: dict[int, torch.Tensor] = {}
 
     def _autocast(self):
@@ -85,13 +93,16 @@ class DepthEstimator:
         img = pad_to_multiple(self.image(i)[None], self.model.cfg.stride, self.padded).to(self.device)
         return img.contiguous(memory_format=self.memory_format)
 
-    def features(self, i: int) -> Features:
-        if i in self.cache:
-            self.cache.move_to_end(i)
-            return self.cache[i]
+    def features(self, i: int, factor: int = 1) -> Features:
+        """FPN features of view ``i``'s padded image, area-averaged ``factor`` times (cached)."""
+        key = (i, factor)
+        if key in self.cache:
+            self.cache.move_to_end(key)
+            return self.cache[key]
+        image = self.padded_image(i)
         with torch.inference_mode(), self._autocast():
-            feats = self.model.encode(self.padded_image(i))
-        self.cache[i] = feats
+            feats = self.model.encode(image if factor == 1 else F.avg_pool2d(image, factor))
+        self.cache[key] = feats
         while len(self.cache) > self.cache_size:
             self.cache.popitem(last=False)
         return feats
@@ -109,17 +120,18 @@ class DepthEstimator:
         K_src = torch.stack([torch.tensor(self.views[s].K) for s in sources])
         cams = ViewCameras(K_ref[None].float().to(dev), K_src[None].float().to(dev), R[None].float().to(dev),
                            t[None].float().to(dev))
-        ref_f = self.features(ref)
-        src_f = Features.cat([self.features(s) for s in sources])
         self.model.source_chunk = auto_source_chunk(*self.padded, len(sources))
         d_min, d_max = torch.tensor([depth_range[0]], device=dev), torch.tensor([depth_range[1]], device=dev)
+
+        def features(factor: int = 1) -> tuple[Features, Features]:
+            return self.features(ref, factor), Features.cat([self.features(s, factor) for s in sources])
+
         with self._autocast():
-            if self.coarse_start:  # the coarse passes encode their downscaled images; the full one uses the cache
-                src_images = torch.cat([self.padded_image(s) for s in sources])[None]
-                out = coarse_start_infer(self.model, self.padded_image(ref), src_images, cams, d_min, d_max, iters,
-                                         self.coarse_start, full_features=(ref_f, src_f))
+            if self.coarse_start:
+                out = coarse_start_passes(self.model, features, self.padded, cams, d_min, d_max, iters,
+                                          self.coarse_start)
             else:
-                out = self.model.infer(ref_f, src_f, cams, d_min, d_max, iters)
+                out = self.model.infer(*features(), cams, d_min, d_max, iters)
         W, H = v.size
         depth = out.depth[0, 0, :H, :W].float().cpu().numpy()
         conf = out.confidence[0, 0, :H, :W].float().cpu().numpy()

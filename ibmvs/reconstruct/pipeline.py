@@ -23,7 +23,7 @@ from ibmvs.io.dense import write_dense_map
 from ibmvs.io.ply import write_point_cloud, write_vis
 from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, default_dtype, load_model, use_compile
 from ibmvs.model.compile import compile_networks
-from ibmvs.model.coarse_start import format_coarse_start
+from ibmvs.model.coarse_start import format_coarse_start, resolve_coarse_start, schedule_multiple
 from ibmvs.reconstruct.config import DEFAULT_MAX_SIZE, ReconstructConfig
 from ibmvs.reconstruct.depth_stage import DepthEstimator, available_bytes, estimate_view_bytes
 from ibmvs.reconstruct.previews import write_confidence_preview, write_depth_preview
@@ -60,12 +60,14 @@ def _fit_memory(sizes: list[tuple[int, int]], max_size: int, cfg, device, log) -
 
     ``sizes`` are the undistorted full sizes ``(W, H)``; nothing is written before this check.
     """
-    stride = 16
     for _ in range(8):
         work = [working_size(w, h, max_size) for w, h in sizes]
+        # the coarse start as DepthEstimator resolves it: by the largest view, padded to 16 x its largest factor
+        schedule = resolve_coarse_start(cfg.coarse_start, max(w for w, _ in work), max(h for _, h in work), cfg.iters)
+        stride = 16 * schedule_multiple(schedule)
         W = max(-(-w // stride) * stride for w, _ in work)
         H = max(-(-h // stride) * stride for _, h in work)
-        need = estimate_view_bytes(W, H, cfg.num_src, cfg.dtype, min(cfg.feature_cache, len(sizes)))
+        need = estimate_view_bytes(W, H, cfg.num_src, cfg.dtype, min(cfg.feature_cache, len(sizes)), schedule)
         free = available_bytes(device)
         if need <= 0.9 * free:
             return max_size
@@ -79,6 +81,12 @@ def _fit_memory(sizes: list[tuple[int, int]], max_size: int, cfg, device, log) -
             f"lowering the resolution to a longest side of {new_side}")
         max_size = new_side
     return max_size
+
+def _image_sizes(coarse_start) -> str:
+    """The image sizes a view runs the networks at: the full one and one per coarse-start pass."""
+    n = len(coarse_start) + 1
+    return "1 image size" if n == 1 else f"{n} image sizes (the coarse start's and the full one)"
+
 
 def reconstruct(cfg: ReconstructConfig, log=None, progress: bool = True) -> dict:
     """Run the whole pipeline; returns the summary that is also written as JSON.
@@ -137,7 +145,8 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
     ranks = f", {dctx.world_size} ranks ({dctx.backend})" if dctx.distributed else ""
     log(f"ibmvs: {len(work.views)} views at up to {work.grid[0]}x{work.grid[1]}, S={cfg.num_src}, T={cfg.iters}, "
         f"device {inp.device}{ranks}, {cfg.dtype}, ops backend {ops.resolved_backend(cfg.backend)}"
-        + ("; networks compiled at the first view (about a minute; --no-compile skips it)" if cfg.compile else ""))
+        + (f"; networks compiled at the first view for each of its {_image_sizes(work.estimator.coarse_start)} "
+           "(a minute or more each; --no-compile skips it)" if cfg.compile else ""))
 
     t0 = time.perf_counter()
     per_view_seconds, skipped = _estimate_depths(cfg, dctx, inp, work, progress)  # 3. this rank's views

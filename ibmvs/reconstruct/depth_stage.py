@@ -123,15 +123,15 @@ class DepthEstimator:
         self.model.source_chunk = auto_source_chunk(*self.padded, len(sources))
         d_min, d_max = torch.tensor([depth_range[0]], device=dev), torch.tensor([depth_range[1]], device=dev)
 
-        def features(factor: int = 1) -> tuple[Features, Features]:
+        def view_features(factor: int = 1) -> tuple[Features, Features]:  # (reference, sources), cached
             return self.features(ref, factor), Features.cat([self.features(s, factor) for s in sources])
 
         with self._autocast():
             if self.coarse_start:
-                out = coarse_start_passes(self.model, features, self.padded, cams, d_min, d_max, iters,
+                out = coarse_start_passes(self.model, view_features, self.padded, cams, d_min, d_max, iters,
                                           self.coarse_start)
             else:
-                out = self.model.infer(*features(), cams, d_min, d_max, iters)
+                out = self.model.infer(*view_features(), cams, d_min, d_max, iters)
         W, H = v.size
         depth = out.depth[0, 0, :H, :W].float().cpu().numpy()
         conf = out.confidence[0, 0, :H, :W].float().cpu().numpy()

@@ -82,10 +82,11 @@ def _fit_memory(sizes: list[tuple[int, int]], max_size: int, cfg, device, log) -
         max_size = new_side
     return max_size
 
+
 def _image_sizes(coarse_start) -> str:
-    """The image sizes a view runs the networks at: the full one and one per coarse-start pass."""
+    """How many image sizes a view runs the networks at: the full one and one per coarse-start pass."""
     n = len(coarse_start) + 1
-    return "1 image size" if n == 1 else f"{n} image sizes (the coarse start's and the full one)"
+    return "1 image size" if n == 1 else f"{n} image sizes"
 
 
 def reconstruct(cfg: ReconstructConfig, log=None, progress: bool = True) -> dict:
@@ -145,7 +146,7 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
     ranks = f", {dctx.world_size} ranks ({dctx.backend})" if dctx.distributed else ""
     log(f"ibmvs: {len(work.views)} views at up to {work.grid[0]}x{work.grid[1]}, S={cfg.num_src}, T={cfg.iters}, "
         f"device {inp.device}{ranks}, {cfg.dtype}, ops backend {ops.resolved_backend(cfg.backend)}"
-        + (f"; networks compiled at the first view for each of its {_image_sizes(work.estimator.coarse_start)} "
+        + (f"; networks compiled at the first view, for each of its {_image_sizes(work.estimator.coarse_start)} "
            "(a minute or more each; --no-compile skips it)" if cfg.compile else ""))
 
     t0 = time.perf_counter()

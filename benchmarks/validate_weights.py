@@ -13,7 +13,8 @@ With ``--trace`` it adds, per kind and iteration, :func:`ibmvs.eval.decisions.de
 experiment, not an inference option: the update (Eq. 2) uses ``sigmoid(K logit(B))`` instead of the
 masks ``B`` (``K = inf``: hard decisions, ``B > 0.5``); the W-Net still sees the entropy of ``B``.
 ``--coarse-start`` takes schedules separated by ``;`` (:mod:`ibmvs.model.coarse_start`, ``""`` = the
-paper's algorithm) and prints one line per checkpoint and schedule, with the schedule in it; its
+paper's algorithm) and prints one line per checkpoint and schedule, with the schedule in it (``"none"``
+for the paper's; ``""`` in the records made before 2026-12-25); its
 trace holds the full-size iterations only. ``--dtype bfloat16`` runs the network under bfloat16
 autocast, as ``ibmvs reconstruct`` does on CUDA by default (float32, the default here, is what every
 record of this script before 2026-12-25 used).
@@ -36,7 +37,8 @@ from ibmvs.eval.depth import depth_metrics
 from ibmvs.geometry import relative_pose
 from ibmvs.errors import InputError
 from ibmvs.model import ViewCameras, estimate_depth, load_model
-from ibmvs.model.coarse_start import Schedule, check_coarse_start, parse_coarse_start, resolve_coarse_start
+from ibmvs.model.coarse_start import (Schedule, check_coarse_start, format_coarse_start, parse_coarse_start,
+                                      resolve_coarse_start)
 
 #: T of every validation run.
 ITERATIONS = 8
@@ -83,7 +85,7 @@ def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen, 
     setting = (f"seeds {seeds[0]}-{seeds[-1]} per kind (validation range), {width}x{height}, reference view 0, "
                "S=4 (views 1-4), T=8, GT depth range [0.95 min, 1.05 max]"
                + ("" if sharpen is None else f"; update masks sharpened, K = {sharpen}")
-               + ("" if dtype == "float32" else f"; {dtype} autocast; backend {ibmvs.ops.resolved_backend()}"))
+               + f"; {dtype}{' autocast' if dtype == 'bfloat16' else ''}, backend {ibmvs.ops.resolved_backend()}")
     for checkpoint in checkpoints:
         model = load_model(checkpoint, device)
         if fusion != "checkpoint":
@@ -91,7 +93,7 @@ def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen, 
         for schedule in schedules:
             result = {"checkpoint": checkpoint}
             if coarse_starts is not None:
-                result["coarse_start"] = ",".join(f"{f}:{n}" for f, n in schedule)  # "" = the paper's
+                result["coarse_start"] = format_coarse_start(schedule)
             for kind, kind_scenes in rendered.items():
                 with torch.autocast(torch.device(device).type, torch.bfloat16, enabled=dtype == "bfloat16"):
                     result[kind] = evaluate(model, kind_scenes, trace, device, schedule)

@@ -420,7 +420,7 @@ def test_depth_stage_coarse_start_is_estimate_depths():
     np.testing.assert_allclose(conf, ref.confidence[0, 0].numpy(), rtol=1e-5, atol=1e-6)
 
 
-def test_depth_stage_caches_the_coarse_features_per_image_and_factor(monkeypatch):
+def test_depth_stage_encodes_each_image_once_per_size(monkeypatch):
     """With a coarse start every image is encoded once per size (its own and each factor's), as the
     full-size features always were: a second view on the same images encodes nothing new, and its
     depth is what a fresh estimator gives."""

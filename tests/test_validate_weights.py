@@ -65,7 +65,7 @@ def test_seeds_outside_the_validation_range_are_refused():
 
 
 def test_coarse_start_schedules_each_print_a_line():
-    """--coarse-start ';2:1': the '' line is the run without the option (but for its key), the 2:1 line
+    """--coarse-start ';2:1': the 'none' line is the run without the option (but for its key), the 2:1 line
     differs; a schedule without a full-size iteration is refused."""
     from click.testing import CliRunner
 
@@ -77,7 +77,7 @@ def test_coarse_start_schedules_each_print_a_line():
     both = CliRunner().invoke(script.main, [*args, "--coarse-start", ";2:1"])
     assert plain.exit_code == 0 and both.exit_code == 0, (plain.output, both.output)
     lines = [json.loads(line) for line in both.output.splitlines()]
-    assert [r.pop("coarse_start") for r in lines] == ["", "2:1"]
+    assert [r.pop("coarse_start") for r in lines] == ["none", "2:1"]
     assert lines[0] == json.loads(plain.output)
     assert lines[1]["room"]["under_1"] != lines[0]["room"]["under_1"]
     assert len(lines[0]["room"]["under_1_per_scene"]) == 1

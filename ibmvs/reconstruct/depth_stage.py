@@ -42,6 +42,17 @@ def estimate_view_bytes(width: int, height: int, num_src: int, dtype: str, cache
     return int(px * (at_once * BYTES_PER_PIXEL_SOURCE[dtype] + BYTES_PER_PIXEL_REF[dtype]) + cached_images * feature_bytes)
 
 
+def view_grid(sizes: list[tuple[int, int]], coarse_start: CoarseStart, iterations: int,
+              stride: int) -> tuple[tuple[tuple[int, int], ...], tuple[int, int]]:
+    """The coarse start and the common padded grid of views of ``sizes`` ``(W, H)``: ``"auto"``
+    resolved by the largest side of all views (:func:`resolve_coarse_start`), and ``(Hp, Wp)``, the
+    largest height and width rounded up to ``stride`` times the schedule's largest factor. Used by
+    :class:`DepthEstimator` and, before any view exists, by reconstruct's memory check."""
+    schedule = resolve_coarse_start(coarse_start, max(w for w, _ in sizes), max(h for _, h in sizes), iterations)
+    step = stride * schedule_multiple(schedule)
+    return schedule, (max(-(-h // step) * step for _, h in sizes), max(-(-w // step) * step for w, _ in sizes))
+
+
 def available_bytes(device: torch.device) -> int:
     """Free memory of the device (CUDA: free device memory; CPU: MemAvailable)."""
     if device.type == "cuda":
@@ -59,22 +70,20 @@ def available_bytes(device: torch.device) -> int:
 
 class DepthEstimator:
     """Runs IB-MVS per reference view; each image's FPN features are computed once (LRU cache), with a
-    coarse start also those of its downscaled copies (one entry per image and factor)."""
+    coarse start also those of its downscaled copies, from the same copy of the image on the device."""
 
     def __init__(self, model: IBMVS, views: list[WorkView], device: torch.device, dtype: str, cache_size: int,
                  coarse_start: CoarseStart = (), iters: int | None = None):
         self.model, self.views, self.device = model, views, device
         # the first iterations on downscaled images; "auto": by the largest view and `iters` (default: the model's T)
-        self.coarse_start = resolve_coarse_start(coarse_start, max(v.size[0] for v in views),
-                                                 max(v.size[1] for v in views), iters or model.cfg.iterations)
+        self.coarse_start, self.padded = view_grid([v.size for v in views], coarse_start,
+                                                   iters or model.cfg.iterations, model.cfg.stride)
+        self.factors = (*(f for f, _ in self.coarse_start), 1)  # the sizes each image is encoded at
         self.autocast_dtype = torch.bfloat16 if dtype == "bfloat16" else None
-        stride = model.cfg.stride * schedule_multiple(self.coarse_start)
-        self.padded = (max(-(-v.size[1] // stride) * stride for v in views),
-                       max(-(-v.size[0] // stride) * stride for v in views))
         self.memory_format = torch.channels_last if use_channels_last(device) else torch.contiguous_format
         model.to(memory_format=self.memory_format)
-        self.cache: OrderedDict[tuple[int, int], Features] = OrderedDict()  # (image, factor) -> features
-        self.cache_size = max(cache_size, 1) * (len(self.coarse_start) + 1)  # images times the sizes of each
+        self.cache: OrderedDict[int, dict[int, Features]] = OrderedDict()  # image -> {factor: features}
+        self.cache_size = max(cache_size, 1)
         self.images: dict[int, torch.Tensor] = {}
 
     def _autocast(self):
@@ -93,16 +102,16 @@ class DepthEstimator:
         img = pad_to_multiple(self.image(i)[None], self.model.cfg.stride, self.padded).to(self.device)
         return img.contiguous(memory_format=self.memory_format)
 
-    def features(self, i: int, factor: int = 1) -> Features:
-        """FPN features of view ``i``'s padded image, area-averaged ``factor`` times (cached)."""
-        key = (i, factor)
-        if key in self.cache:
-            self.cache.move_to_end(key)
-            return self.cache[key]
+    def features(self, i: int) -> dict[int, Features]:
+        """FPN features of view ``i``'s padded image at each of :attr:`factors` (1: full size, else
+        area-averaged that many times), cached."""
+        if i in self.cache:
+            self.cache.move_to_end(i)
+            return self.cache[i]
         image = self.padded_image(i)
         with torch.inference_mode(), self._autocast():
-            feats = self.model.encode(image if factor == 1 else F.avg_pool2d(image, factor))
-        self.cache[key] = feats
+            feats = {f: self.model.encode(image if f == 1 else F.avg_pool2d(image, f)) for f in self.factors}
+        self.cache[i] = feats
         while len(self.cache) > self.cache_size:
             self.cache.popitem(last=False)
         return feats
@@ -124,7 +133,7 @@ class DepthEstimator:
         d_min, d_max = torch.tensor([depth_range[0]], device=dev), torch.tensor([depth_range[1]], device=dev)
 
         def view_features(factor: int = 1) -> tuple[Features, Features]:  # (reference, sources), cached
-            return self.features(ref, factor), Features.cat([self.features(s, factor) for s in sources])
+            return self.features(ref)[factor], Features.cat([self.features(s)[factor] for s in sources])
 
         with self._autocast():
             if self.coarse_start:

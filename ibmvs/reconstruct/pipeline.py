@@ -23,9 +23,9 @@ from ibmvs.io.dense import write_dense_map
 from ibmvs.io.ply import write_point_cloud, write_vis
 from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, default_dtype, load_model, use_compile
 from ibmvs.model.compile import compile_networks
-from ibmvs.model.coarse_start import format_coarse_start, resolve_coarse_start, schedule_multiple
+from ibmvs.model.coarse_start import format_coarse_start
 from ibmvs.reconstruct.config import DEFAULT_MAX_SIZE, ReconstructConfig
-from ibmvs.reconstruct.depth_stage import DepthEstimator, available_bytes, estimate_view_bytes
+from ibmvs.reconstruct.depth_stage import DepthEstimator, available_bytes, estimate_view_bytes, view_grid
 from ibmvs.reconstruct.previews import write_confidence_preview, write_depth_preview
 from ibmvs.reconstruct.views import WorkView, make_work_views, undistorted_sizes, working_size
 from ibmvs.reconstruct.workspace import Workspace
@@ -55,18 +55,15 @@ def _file_digest(path: Path) -> str:
     return h.hexdigest()[:16]
 
 
-def _fit_memory(sizes: list[tuple[int, int]], max_size: int, cfg, device, log) -> int:
+def _fit_memory(sizes: list[tuple[int, int]], max_size: int, cfg, stride: int, device, log) -> int:
     """The largest ``max_size`` whose views fit in memory (or stop when --max-size was given).
 
     ``sizes`` are the undistorted full sizes ``(W, H)``; nothing is written before this check.
     """
     for _ in range(8):
-        work = [working_size(w, h, max_size) for w, h in sizes]
-        # the coarse start as DepthEstimator resolves it: by the largest view, padded to 16 x its largest factor
-        schedule = resolve_coarse_start(cfg.coarse_start, max(w for w, _ in work), max(h for _, h in work), cfg.iters)
-        stride = 16 * schedule_multiple(schedule)
-        W = max(-(-w // stride) * stride for w, _ in work)
-        H = max(-(-h // stride) * stride for _, h in work)
+        # the coarse start and the padded grid as DepthEstimator will have them
+        schedule, (H, W) = view_grid([working_size(w, h, max_size) for w, h in sizes], cfg.coarse_start, cfg.iters,
+                                     stride)
         need = estimate_view_bytes(W, H, cfg.num_src, cfg.dtype, min(cfg.feature_cache, len(sizes)), schedule)
         free = available_bytes(device)
         if need <= 0.9 * free:
@@ -233,7 +230,7 @@ def _prepare_views(cfg: ReconstructConfig, dctx: distributed.DistContext, inp: _
     ws = Workspace(cfg.workspace)
     max_size = cfg.max_size if cfg.max_size is not None else DEFAULT_MAX_SIZE[inp.device.type]
     with dctx.guard("estimating the memory"):
-        max_size = _fit_memory(undistorted_sizes(inp.scene), max_size, cfg, inp.device, log)
+        max_size = _fit_memory(undistorted_sizes(inp.scene), max_size, cfg, inp.model.cfg.stride, inp.device, log)
     fitted = min(dctx.gather(max_size))  # every rank uses the resolution of the one with the least memory
     if fitted < max_size:
         log(f"warning: another rank has less free memory; every rank uses a longest side of {fitted}")

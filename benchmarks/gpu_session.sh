@@ -11,7 +11,8 @@
 #             starts a fresh Adam on weights that already learned something; SEED the data stream's
 #             seed, default 0: a continuation of shipped weights should take a new one, or it replays
 #             the scenes of the earlier runs; KINDS the scene mix, e.g. object:1,room:2 (default equal shares); S2_RESUME=1 continues stage 2 from /tmp/run/s2/last.pt of
-#             an earlier call on the same warm machine, with its Adam state, step and settings)
+#             an earlier call on the same warm machine, with its Adam state, step and settings; S3_RESUME=1 does
+#             the same for stage 3 from /tmp/run/s3/last.pt, with S2_MIN=0 so that stage 2 is skipped)
 #             VAL_SCENES (default 6) held-out scenes per kind validated every VAL_EVERY (default 300) steps and at
 #             the start of a run from a checkpoint, with VAL_SOURCES (default 4) source views, as inference runs
 #             (stages 1-2 train with one); the best-scoring weights of each stage are exported too
@@ -40,6 +41,9 @@
 #             benchmarks/tensor_peak.py on CUDA in bfloat16 and float32)
 # Everything it produces goes under $OUT (logs.tar, weights_fp16.pt: only of the stages this call ran, though a
 # warm machine keeps earlier calls' /tmp/run).
+# A call brings back at most 8 files from $OUT: this script writes up to 5 (logs.tar and four weight exports),
+# so a wrapper that adds its own must keep to 3 more (on 2026-12-25 a call wrote 11; the validation record and both
+# weight exports did not come back).
 set -uo pipefail
 TRAIN_MIN=${1:-6}; shift || true
 JOBS=" ${*:-train checks accuracy} "
@@ -104,7 +108,11 @@ if has train; then
         python3 -m ibmvs_cli train --stage 2 --out $RUN/s2 $INIT2 --max-minutes $S2 $B2 $R2 --lr ${S2_LR:-1e-4} $COMMON
       fi
       [ "$S2" != 0 ] && RAN="$RAN s2"
-      if [ "$S3" != 0 ]; then
+      if [ "$S3" != 0 ] && [ "${S3_RESUME:-0}" = 1 ] && [ -f $RUN/s3/last.pt ]; then
+        stamp "train: stage 3 resumed from $RUN/s3/last.pt"
+        python3 -m ibmvs_cli train --stage 3 --out $RUN/s3 --resume --max-minutes $S3 --no-progress
+        RAN="$RAN s3"
+      elif [ "$S3" != 0 ]; then
         W3=""; [ "${S3_WNET_ONLY:-0}" = 1 ] && W3="--wnet-only"
         stamp "train: stage 3 ${W3}"
         python3 -m ibmvs_cli train --stage 3 --out $RUN/s3 $INIT3 --max-minutes $S3 $B3 $R3 --lr ${S3_LR:-2e-5} $W3 $COMMON ${S3_STEPS:+--steps $S3_STEPS}

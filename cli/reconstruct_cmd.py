@@ -30,7 +30,8 @@ from ibmvs.view_selection import parse_depth_range
 @click.option("--dtype", type=click.Choice(["auto", "float32", "bfloat16"]), default="auto", show_default=True,
               help="Network precision (bfloat16 = autocast; auto = bfloat16 on CUDA, float32 on the CPU).")
 @click.option("--compile/--no-compile", "compile_nets", default=None,
-              help="torch.compile the networks (at the first view, a minute or more per image size) [default: on CUDA].")
+              help="torch.compile the networks at the first view (1984x1312 on an H200: about 80 s with an empty compile "
+                   "cache, 15 s with a warm one) [default: on CUDA].")
 @click.option("--weights", type=click.Path(path_type=Path), default=None, help="Checkpoint (default: shipped weights).")
 @click.option("--backend", type=click.Choice(["auto", "torch", "ext"]), default="auto", show_default=True,
               help="Compiled ops (ext) or the pure-PyTorch path.")

@@ -30,6 +30,7 @@ import torch
 
 import ibmvs.ops
 
+from ibmvs.bench.timing import autocast
 from ibmvs.data.synthetic import SynthConfig, generate_scene
 from ibmvs.device import keep_freed_host_memory
 from ibmvs.eval.decisions import decision_trace, pool_traces
@@ -95,7 +96,7 @@ def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen, 
             if coarse_starts is not None:
                 result["coarse_start"] = format_coarse_start(schedule)
             for kind, kind_scenes in rendered.items():
-                with torch.autocast(torch.device(device).type, torch.bfloat16, enabled=dtype == "bfloat16"):
+                with autocast(torch.device(device), dtype):
                     result[kind] = evaluate(model, kind_scenes, trace, device, schedule)
             result["setting"] = setting
             click.echo(json.dumps(result))

@@ -31,7 +31,7 @@ from ibmvs.view_selection import parse_depth_range
               help="Network precision (bfloat16 = autocast; auto = bfloat16 on CUDA, float32 on the CPU).")
 @click.option("--compile/--no-compile", "compile_nets", default=None,
               help="torch.compile the networks at the first view (1984x1312 on an H200: about 80 s with an empty compile "
-                   "cache, 15 s with a warm one) [default: on CUDA].")
+                   "cache, 17 s with a warm one) [default: on CUDA].")
 @click.option("--weights", type=click.Path(path_type=Path), default=None, help="Checkpoint (default: shipped weights).")
 @click.option("--backend", type=click.Choice(["auto", "torch", "ext"]), default="auto", show_default=True,
               help="Compiled ops (ext) or the pure-PyTorch path.")

@@ -144,7 +144,7 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
     log(f"ibmvs: {len(work.views)} views at up to {work.grid[0]}x{work.grid[1]}, S={cfg.num_src}, T={cfg.iters}, "
         f"device {inp.device}{ranks}, {cfg.dtype}, ops backend {ops.resolved_backend(cfg.backend)}"
         + (f"; networks compiled at the first view, for each of its {_image_sizes(work.estimator.coarse_start)} "
-           "(at 1984x1312 on an H200 about 80 s in all with an empty compile cache, 15 s with a warm one; "
+           "(at 1984x1312 on an H200 about 80 s in all with an empty compile cache, 17 s with a warm one; "
            "--no-compile skips it)" if cfg.compile else ""))
 
     t0 = time.perf_counter()

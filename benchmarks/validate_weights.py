@@ -17,7 +17,9 @@ paper's algorithm) and prints one line per checkpoint and schedule, with the sch
 for the paper's; ``""`` in the records made before 2026-12-25); its
 trace holds the full-size iterations only. ``--dtype bfloat16`` runs the network under bfloat16
 autocast, as ``ibmvs reconstruct`` does on CUDA by default (float32, the default here, is what every
-record of this script before 2026-12-25 used).
+record of this script before 2026-12-25 used). All scenes are rendered on the CPU before the first network
+loads: on the 16-core GPU machine two of these runs side by side rendered for over 450 s without finishing
+(one alone renders and scores 32 scenes per kind in 79 s), so run them one at a time there.
 """
 from __future__ import annotations
 
@@ -30,14 +32,13 @@ import torch
 
 import ibmvs.ops
 
-from ibmvs.bench.timing import autocast
 from ibmvs.data.synthetic import SynthConfig, generate_scene
 from ibmvs.device import keep_freed_host_memory
 from ibmvs.eval.decisions import decision_trace, pool_traces
 from ibmvs.eval.depth import depth_metrics
 from ibmvs.geometry import relative_pose
 from ibmvs.errors import InputError
-from ibmvs.model import ViewCameras, estimate_depth, load_model
+from ibmvs.model import ViewCameras, autocast, estimate_depth, load_model
 from ibmvs.model.coarse_start import (Schedule, check_coarse_start, format_coarse_start, parse_coarse_start,
                                       resolve_coarse_start)
 

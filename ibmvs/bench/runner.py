@@ -16,13 +16,13 @@ from ibmvs import __version__, ops
 from ibmvs.bench.config import BenchConfig
 from ibmvs.bench.profiling import VIEW_RANGE, stage_breakdown, top_operators
 from ibmvs.bench.scene import BenchScene, load_bench_model, prepare_scene
-from ibmvs.bench.timing import ViewTimer, autocast, device_info, sync
+from ibmvs.bench.timing import ViewTimer, device_info, sync
 from ibmvs.device import resolve_device
 from ibmvs.errors import InputError
 from ibmvs.eval.depth import pooled_depth_metrics
 from ibmvs.fusion import FusionConfig, fuse_point_cloud
 from ibmvs.geometry import relative_pose
-from ibmvs.model import (IBMVS, ViewCameras, auto_image_chunk, auto_source_chunk, default_dtype, estimate_depth,
+from ibmvs.model import (IBMVS, ViewCameras, auto_image_chunk, auto_source_chunk, autocast, default_dtype, estimate_depth,
                          use_channels_last, use_compile)
 from ibmvs.model.compile import compile_networks
 from ibmvs.model.coarse_start import format_coarse_start

@@ -1,7 +1,6 @@
-"""Timing on the device (CUDA events or the host clock), autocast, and the device description."""
+"""Timing on the device (CUDA events or the host clock) and the device description."""
 from __future__ import annotations
 
-import contextlib
 import gc
 import time
 
@@ -41,12 +40,6 @@ class ViewTimer:
     @property
     def ms(self) -> float:
         return self.device_ms if self.device_ms is not None else self.wall_ms
-
-
-def autocast(device: torch.device, dtype: str):
-    if dtype == "bfloat16":
-        return torch.autocast(device.type, dtype=torch.bfloat16)
-    return contextlib.nullcontext()
 
 
 def device_info(device: torch.device) -> dict:

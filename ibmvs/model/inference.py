@@ -1,6 +1,8 @@
 """Depth estimation for one reference view of any size: padding, inference mode, cropping."""
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import torch.nn.functional as F
 
@@ -53,6 +55,14 @@ def default_dtype(device: torch.device) -> str:
     H100 at 1984x1312: 623 vs 849 ms per view eagerly, the share of pixels under 1 % error within 0.01
     points of float32; benchmarks/README.md), float32 elsewhere (the CPU's bfloat16 is not faster)."""
     return "bfloat16" if torch.device(device).type == "cuda" else "float32"
+
+
+def autocast(device: torch.device, dtype: str):
+    """The context a network ``dtype`` (``'bfloat16'`` or ``'float32'``) runs in on ``device``:
+    bfloat16 autocast, or nothing (float32)."""
+    if dtype == "bfloat16":
+        return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
 
 
 def use_compile(device: torch.device) -> bool:

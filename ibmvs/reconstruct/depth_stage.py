@@ -1,7 +1,6 @@
 """Per-view IB-MVS depth estimation with a cache of image features."""
 from __future__ import annotations
 
-import contextlib
 from collections import OrderedDict
 
 import numpy as np
@@ -9,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 from ibmvs.geometry import relative_pose
-from ibmvs.model import IBMVS, Features, ViewCameras, auto_source_chunk, pad_to_multiple, use_channels_last
+from ibmvs.model import IBMVS, Features, ViewCameras, auto_source_chunk, autocast, pad_to_multiple, use_channels_last
 from ibmvs.model.coarse_start import (CoarseStart, Schedule, coarse_start_passes, resolve_coarse_start,
                                       schedule_multiple)
 from ibmvs.reconstruct.views import WorkView
@@ -79,17 +78,12 @@ class DepthEstimator:
         self.coarse_start, self.padded = view_grid([v.size for v in views], coarse_start,
                                                    iters or model.cfg.iterations, model.cfg.stride)
         self.factors = (*(f for f, _ in self.coarse_start), 1)  # the sizes each image is encoded at
-        self.autocast_dtype = torch.bfloat16 if dtype == "bfloat16" else None
+        self.dtype = dtype
         self.memory_format = torch.channels_last if use_channels_last(device) else torch.contiguous_format
         model.to(memory_format=self.memory_format)
         self.cache: OrderedDict[int, dict[int, Features]] = OrderedDict()  # image -> {factor: features}
         self.cache_size = max(cache_size, 1)
         self.images: dict[int, torch.Tensor] = {}
-
-    def _autocast(self):
-        if self.autocast_dtype is None:
-            return contextlib.nullcontext()
-        return torch.autocast(self.device.type, dtype=self.autocast_dtype)
 
     def image(self, i: int) -> torch.Tensor:
         """``[3, H, W]`` image of view ``i`` at depth-map resolution (CPU, cached)."""
@@ -109,7 +103,7 @@ class DepthEstimator:
             self.cache.move_to_end(i)
             return self.cache[i]
         image = self.padded_image(i)
-        with torch.inference_mode(), self._autocast():
+        with torch.inference_mode(), autocast(self.device, self.dtype):
             feats = {f: self.model.encode(image if f == 1 else F.avg_pool2d(image, f)) for f in self.factors}
         self.cache[i] = feats
         while len(self.cache) > self.cache_size:
@@ -135,7 +129,7 @@ class DepthEstimator:
         def view_features(factor: int = 1) -> tuple[Features, Features]:  # (reference, sources), cached
             return self.features(ref)[factor], Features.cat([self.features(s)[factor] for s in sources])
 
-        with self._autocast():
+        with autocast(self.device, self.dtype):
             if self.coarse_start:
                 out = coarse_start_passes(self.model, view_features, self.padded, cams, d_min, d_max, iters,
                                           self.coarse_start)

@@ -1,7 +1,7 @@
 """Where the network misses: the share under 1 % split by visibility and by texture.
 
     python benchmarks/error_breakdown.py [--weights CKPT] [--scenes 4] [--size 640x480] [--plane-sweep]
-                                         [--oracle-fusion] [--out FILE]
+                                         [--oracle-fusion] [--coarse-start 2:2] [--out FILE]
 
 The scenes, seeds, S and T of ``accuracy.py`` (held-out synthetic scenes, S = 4, T = 8). Every
 valid reference pixel gets two labels from the exact ground truth:
@@ -16,7 +16,8 @@ valid reference pixel gets two labels from the exact ground truth:
 Methods: the network; with ``--plane-sweep`` also accuracy.py's plane-sweep baseline (same planes
 and window); with ``--oracle-fusion`` also the network with Eq. 3's fusion weights set from the GT
 visibility (equal over the sources that see the pixel, zero for the others) instead of the
-W-Net's, which asks how much a visibility-perfect W-Net could add. For each label and method the
+W-Net's, which asks how much a visibility-perfect W-Net could add. ``--coarse-start`` runs the network
+with accuracy.py's option of that name (default: the paper's algorithm). For each label and method the
 report gives the share of the kind's valid pixels it holds and the share of those under 1 % / 5 %
 relative depth error. If most misses sit in one class (e.g. pixels seen by
 no source, which no matching can recover), that says where training should go — or which part
@@ -42,6 +43,7 @@ from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, LevelOutput, load_model
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from accuracy import AccuracyConfig, _pct, held_out_seeds, run_network, run_plane_sweep  # noqa: E402  (its scenes, runs, format)
+from ibmvs.model.coarse_start import parse_coarse_start  # noqa: E402
 
 #: Bin edges of the 7x7 grey-level standard deviation (images in 0..1).
 TEXTURE_EDGES = (0.0, 0.01, 0.02, 0.04, 0.08, float("inf"))
@@ -127,14 +129,14 @@ def breakdown(model, kind: str, seeds: list[int], cfg: AccuracyConfig, iteration
         vis = seen.sum(0)
         tex = torch.bucketize(local_texture(s["ref_image"]), tex_edges[1:-1], right=True)
         inputs = {k: v.to(device) for k, v in s.items() if k != "src_depths"}
-        preds = {f"ibmvs T={iterations}": run_network(model, inputs, (iterations,), device)[0][iterations]}
+        preds = {f"ibmvs T={iterations}": run_network(model, inputs, (iterations,), device, cfg.coarse_start)[0][iterations]}
         if plane_sweep:
             preds["plane sweep"] = run_plane_sweep(inputs, cfg, device)[0]
         if oracle_fusion:
             hidden = torch.where(seen, 0.0, ORACLE_HIDDEN_LOGIT).to(device)[None]  # all hidden: equal weights
             with fusion_logits_replaced(model, lambda full: hidden.to(full.masks.dtype)):
-                preds[f"ibmvs T={iterations}, GT-visibility fusion"] = run_network(model, inputs, (iterations,),
-                                                                                 device)[0][iterations]
+                preds[f"ibmvs T={iterations}, GT-visibility fusion"] = run_network(model, inputs, (iterations,), device,
+                                                                                 cfg.coarse_start)[0][iterations]
         line = []
         for method, pred in preds.items():
             rel = (torch.as_tensor(pred) - gt).abs() / gt.clamp_min(1e-12)
@@ -159,21 +161,24 @@ def breakdown(model, kind: str, seeds: list[int], cfg: AccuracyConfig, iteration
 @click.option("--plane-sweep", is_flag=True, help="Also break down accuracy.py's plane-sweep baseline.")
 @click.option("--oracle-fusion", is_flag=True,
               help="Also run the network with Eq. 3's weights from the GT visibility instead of the W-Net.")
+@click.option("--coarse-start", default="none", show_default=True,
+              help="The network's first iterations at a smaller size, as accuracy.py's option (none = the paper's algorithm).")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Also write the JSON here.")
-def main(weights, scenes, size, iterations, device, plane_sweep, oracle_fusion, out):
+def main(weights, scenes, size, iterations, device, plane_sweep, oracle_fusion, coarse_start, out):
     try:
         width, height = (int(x) for x in size.lower().split("x"))
     except ValueError:
         raise click.UsageError(f"--size: expected WxH, got {size!r}") from None
-    cfg = AccuracyConfig(weights=weights, scenes=scenes, width=width, height=height)
+    cfg = AccuracyConfig(weights=weights, scenes=scenes, width=width, height=height, iterations=(iterations,))
     try:
+        cfg.coarse_start = parse_coarse_start(coarse_start)
         cfg.validate()
     except InputError as e:
         raise click.UsageError(str(e)) from None
     dev = torch.device(device)
     model = load_model(weights or DEFAULT_WEIGHTS, dev)
     report = {"command": " ".join(sys.argv), "weights": str(weights or DEFAULT_WEIGHTS), "size": [width, height],
-              "num_src": cfg.num_src, "iterations": iterations, "texture_edges": list(TEXTURE_EDGES[:-1]),
+              "num_src": cfg.num_src, "iterations": iterations, "coarse_start": coarse_start, "texture_edges": list(TEXTURE_EDGES[:-1]),
               "visibility_tolerance": VISIBILITY_TOLERANCE, "kinds": {}}
     for kind in cfg.kinds:
         seeds = held_out_seeds(kind, scenes, cfg.seed_base)

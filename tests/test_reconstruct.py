@@ -66,7 +66,7 @@ def test_shipped_weights_reconstruct_better_than_untrained(tmp_path_factory, tmp
     Both run with the shipped weights' settings (W-Net fusion, S = 2, T = 8, ETH3D high-res
     fusion preset) on a fixed 5-view object scene at 192x144 (the shipped weights were trained at
     320x256, then 640x480; at 96x72 they are no better than chance). Measured on the development machine (CPU,
-    torch 2.13): shipped 0.562 (the weights before: 0.560, 0.572, 0.567, 0.560, 0.564, 0.574, 0.568, 0.570, 0.573, 0.558, 0.569, 0.599, 0.537, 0.488; those of 2026-12-17: 0.394), untrained
+    torch 2.13): shipped 0.573 (the weights before: 0.562, 0.560, 0.572, 0.567, 0.560, 0.564, 0.574, 0.568, 0.570, 0.573, 0.558, 0.569, 0.599, 0.537, 0.488; those of 2026-12-17: 0.394), untrained
     (seed 0) 0.171, the earlier CPU-trained weights 0.327.
     """
     assert DEFAULT_WEIGHTS.is_file(), "the package must ship trained default weights"
@@ -85,7 +85,7 @@ def test_shipped_weights_reconstruct_better_than_untrained(tmp_path_factory, tmp
     assert f_trained >= F_SCORE_THRESHOLD > f_untrained, (f_trained, f_untrained)
 
 
-#: Between the measured F-scores of the shipped (0.562) and an untrained (0.171) network.
+#: Between the measured F-scores of the shipped (0.573) and an untrained (0.171) network.
 F_SCORE_THRESHOLD = 0.30
 
 

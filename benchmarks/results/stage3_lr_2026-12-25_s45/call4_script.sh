@@ -1,0 +1,1 @@
+source benchmarks/device_env.sh >/dev/null 2>&1; IBMVS_BACKEND=torch timeout 55 python3 benchmarks/accuracy.py --weights carry/mA_fp16.pt --device cuda --scenes 8 --max-minutes 1 --coarse-start 2:2 --tag gpu_mA_2x2 --out-dir $OUT > $OUT/acc.log 2>&1

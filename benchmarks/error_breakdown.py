@@ -40,10 +40,10 @@ from ibmvs.errors import InputError
 from ibmvs.geometry import VISIBILITY_TOLERANCE, source_visibility
 from ibmvs.io import atomic_write_text, strict_json
 from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, LevelOutput, load_model
+from ibmvs.model.coarse_start import parse_coarse_start
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from accuracy import AccuracyConfig, _pct, held_out_seeds, run_network, run_plane_sweep  # noqa: E402  (its scenes, runs, format)
-from ibmvs.model.coarse_start import parse_coarse_start  # noqa: E402
 
 #: Bin edges of the 7x7 grey-level standard deviation (images in 0..1).
 TEXTURE_EDGES = (0.0, 0.01, 0.02, 0.04, 0.08, float("inf"))

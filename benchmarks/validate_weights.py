@@ -18,8 +18,8 @@ for the paper's; ``""`` in the records made before 2026-12-25); its
 trace holds the full-size iterations only. ``--dtype bfloat16`` runs the network under bfloat16
 autocast, as ``ibmvs reconstruct`` does on CUDA by default (float32, the default here, is what every
 record of this script before 2026-12-25 used). All scenes are rendered on the CPU before the first network
-loads: on the 16-core GPU machine two of these runs side by side rendered for over 450 s without finishing
-(one alone renders and scores 32 scenes per kind in 79 s), so run them one at a time there.
+loads. On the 16-core GPU machine two of these runs side by side had not loaded a network after 450 s (GPU memory
+stayed at 0-4 MiB), where one alone rendered and scored 32 scenes per kind in 79 s: run them one at a time there.
 """
 from __future__ import annotations
 

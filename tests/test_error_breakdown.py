@@ -120,3 +120,32 @@ def test_rendered_scene_is_the_accuracy_benchmarks_scene():
     assert mine["src_depths"].shape == (2, 48, 64)
     for k in SAMPLE_KEYS:
         assert mine[k].dtype == torch.float32 and torch.equal(mine[k], theirs[k]), k
+
+
+def test_breakdown_runs_the_network_with_the_configured_coarse_start():
+    """``--coarse-start`` reaches the network: the breakdown's pooled counts under 1 % and 5 % are those
+    of accuracy.py's run with the same schedule on the same scene, and the paper's schedule gives other
+    per-class counts (a small untrained network, one tiny room scene, T = 3)."""
+    from ibmvs.model import IBMVS
+
+    eb = load_benchmark("error_breakdown")
+    torch.manual_seed(0)
+    model = IBMVS().eval()
+    cpu = torch.device("cpu")
+
+    def counts(schedule):
+        cfg = eb.AccuracyConfig(num_src=2, width=64, height=48, iterations=(3,), coarse_start=schedule)
+        report = eb.breakdown(model, "room", [950_000], cfg, 3, cpu, log=lambda *_: None)
+        per_class = [(p["under_1"], p["under_5"]) for p in report["ibmvs T=3"]["visibility"]]
+        s = eb.render_scene("room", 950_000, cfg)
+        pred = torch.as_tensor(eb.run_network(model, s, (3,), cpu, schedule)[0][3])
+        gt = s["ref_depth"]
+        rel = ((pred - gt).abs() / gt.clamp_min(1e-12))[gt > 0]
+        direct = (int((rel < 0.01).sum()), int((rel < 0.05).sum()))
+        return per_class, direct
+
+    coarse, coarse_direct = counts(((2, 2),))
+    paper, paper_direct = counts(())
+    assert tuple(map(sum, zip(*coarse))) == coarse_direct
+    assert tuple(map(sum, zip(*paper))) == paper_direct
+    assert coarse != paper

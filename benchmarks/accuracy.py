@@ -25,6 +25,7 @@ Usage::
     python benchmarks/accuracy.py                       # shipped weights, GPU if available
     python benchmarks/accuracy.py --weights runs/s3/final.pt --scenes 8 --max-minutes 8
     python benchmarks/accuracy.py --quick --device cpu --weights untrained   # smoke test, not a measurement
+    python benchmarks/accuracy.py --upscale 2 --coarse-start 2:2   # both methods on inputs magnified 2x
 
 Writes ``benchmarks/results/accuracy_<tag>.json`` (after every scene, so an interrupted run keeps
 what it measured) and prints a markdown table.
@@ -114,6 +115,16 @@ class AccuracyConfig:
     motorcycle_downscale: int = 1
     """Integer downscale of the motorcycle pair (1 = full 741x500; > 1 only for smoke tests)."""
 
+    upscale: float = 1.0
+    """Input magnification of both methods (``--upscale``; 1 = none): each sample's images are
+    resized by this factor (:func:`upscale_sample`) and the depth maps brought back to the GT grid
+    (:func:`to_gt_grid`), so the metrics count the same pixels as without it."""
+
+    back_map: str = "area"
+    """How magnified depth maps come back to the GT grid: ``area`` (inverse depth area-averaged) or
+    ``centre`` (the sample at each GT pixel's centre; odd integer ``upscale`` only), which mixes no
+    depths across an edge."""
+
     max_minutes: float = 8.0
     """Wall-clock budget (0 = none): no new scene starts after it (so one command of 10 minutes
     holds a default run); the JSON says what was done."""
@@ -142,6 +153,12 @@ class AccuracyConfig:
             check_coarse_start(self.coarse_start, min(self.iterations))
         if self.planes < 2 or self.window < 1 or self.window % 2 == 0:
             raise InputError(f"--planes >= 2 and an odd --window are required, got {self.planes}, {self.window}")
+        if not 1.0 <= self.upscale <= 4.0:
+            raise InputError(f"--upscale: must be in [1, 4], got {self.upscale}")
+        if self.back_map not in ("area", "centre"):
+            raise InputError(f"--back-map: must be area or centre, got {self.back_map!r}")
+        if self.back_map == "centre" and (self.upscale != int(self.upscale) or int(self.upscale) % 2 == 0):
+            raise InputError(f"--back-map centre needs an odd integer --upscale, got {self.upscale}")
         if self.motorcycle_downscale < 1:
             raise InputError(f"motorcycle_downscale must be >= 1, got {self.motorcycle_downscale}")
         if self.max_minutes < 0:
@@ -176,6 +193,39 @@ def downscale_sample(s: dict, factor: int) -> dict:
     out["src_K"] = scale_intrinsics(s["src_K"], 1.0 / factor)
     out["ref_depth"] = s["ref_depth"][factor // 2:H:factor, factor // 2:W:factor].contiguous()
     return out
+
+
+def upscale_sample(s: dict, factor: float) -> dict:
+    """The sample's images magnified by ``factor`` (bicubic, clamped to [0, 1]; the size rounded to
+    whole pixels, K scaled by the exact per-axis ratio); the GT depth stays at its size."""
+    if factor == 1.0:
+        return s
+    H, W = s["ref_image"].shape[-2:]
+    h, w = round(H * factor), round(W * factor)
+    out = dict(s)
+    out["ref_image"] = F.interpolate(s["ref_image"][None], size=(h, w), mode="bicubic", align_corners=False)[0].clamp(0, 1)
+    out["src_images"] = F.interpolate(s["src_images"], size=(h, w), mode="bicubic", align_corners=False).clamp(0, 1)
+    out["ref_K"] = scale_intrinsics(s["ref_K"], w / W, h / H)
+    out["src_K"] = scale_intrinsics(s["src_K"], w / W, h / H)
+    return out
+
+
+def to_gt_grid(depth: np.ndarray, height: int, width: int, mode: str = "area") -> np.ndarray:
+    """A depth map ``[h, w]`` on the ``[height, width]`` grid. ``area``: its inverse depth
+    area-averaged (antialiased bilinear, the pixel-centre convention of :func:`upscale_sample`); a
+    pixel that averages in a missing estimate (0) comes out too deep, one with none at all stays 0.
+    ``centre``: the sample at each pixel's centre, for ``h = k * height`` with k odd."""
+    if depth.shape == (height, width):
+        return depth
+    if mode == "centre":
+        k = depth.shape[0] // height
+        if k % 2 == 0 or depth.shape != (k * height, k * width):
+            raise ValueError(f"centre back-mapping needs an odd integer factor, got {depth.shape} -> {(height, width)}")
+        return np.ascontiguousarray(depth[k // 2::k, k // 2::k])
+    d = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float64))
+    inv = torch.where(d > 0, 1.0 / d.clamp_min(1e-12), torch.zeros_like(d))[None, None]
+    inv = F.interpolate(inv, size=(height, width), mode="bilinear", align_corners=False, antialias=True)[0, 0]
+    return torch.where(inv > 0, 1.0 / inv.clamp_min(1e-12), torch.zeros_like(inv)).numpy().astype(np.float32)
 
 
 # ---------------------------------------------------------------------------------- methods
@@ -373,13 +423,16 @@ def run(cfg: AccuracyConfig, command: str = "") -> dict:
                 s = synthetic_sample(data, seed, cfg.num_src, cfg.width, cfg.height, device)
             render_s = time.perf_counter() - t0
             gt = s["ref_depth"].cpu().numpy()
-            entry = {"data": data, "seed": seed, "size": list(gt.shape[::-1]), "num_src": int(s["src_images"].shape[0]),
+            s = upscale_sample(s, cfg.upscale)
+            entry = {"data": data, "seed": seed, "size": list(gt.shape[::-1]),
+                     "input_size": list(s["ref_image"].shape[-1:-3:-1]), "num_src": int(s["src_images"].shape[0]),
                      "valid_share": float((gt > 0).mean()),
                      "depth_range": [float(s["depth_min"]), float(s["depth_max"])], "data_s": render_s, "methods": {}}
             depths, net_s = run_network(model, s, cfg.iterations, device, cfg.coarse_start)
             for it, d in depths.items():
-                entry["methods"][f"ibmvs T={it}"] = col.add(data, f"ibmvs T={it}", d, gt, net_s)
+                entry["methods"][f"ibmvs T={it}"] = col.add(data, f"ibmvs T={it}", to_gt_grid(d, *gt.shape, cfg.back_map), gt, net_s)
             ps, ps_s = run_plane_sweep(s, cfg, device)
+            ps = to_gt_grid(ps, *gt.shape, cfg.back_map)
             entry["methods"]["plane sweep"] = col.add(data, "plane sweep", ps, gt, ps_s)
             entry["seconds"] = {"network": net_s, "plane_sweep": ps_s}
             report["per_view"].append(entry)
@@ -413,14 +466,19 @@ def run(cfg: AccuracyConfig, command: str = "") -> dict:
 @click.option("--no-motorcycle", is_flag=True, help="Skip the Middlebury motorcycle pair.")
 @click.option("--tag", default=None, help="Result name: benchmarks/results/accuracy_<tag>.json.")
 @click.option("--out-dir", default=AccuracyConfig.out_dir, show_default=True, help="Folder of the result file.")
+@click.option("--upscale", type=float, default=1.0, show_default=True,
+              help="Magnify both methods' input images by this factor; the depth maps are compared on the GT grid.")
+@click.option("--back-map", type=click.Choice(["area", "centre"]), default="area", show_default=True,
+              help="With --upscale: depth back to the GT grid by area-averaging, or the GT pixel centre's sample (odd factors).")
 @click.option("--coarse-start", default="none", show_default=True,
               help="FACTOR:ITERATIONS[,...]: the network's first iterations on downscaled images; auto: "
                    "reconstruct's default, by image size; none: the paper's algorithm.")
-def main(weights, device, scenes, max_minutes, quick, planes, kinds, no_motorcycle, tag, out_dir, coarse_start):
+def main(weights, device, scenes, max_minutes, quick, planes, kinds, no_motorcycle, tag, out_dir, upscale, back_map, coarse_start):
     """Accuracy of IB-MVS vs. a plane-sweep baseline on held-out synthetic scenes and the Middlebury motorcycle."""
     keep_freed_host_memory()  # as the ibmvs command (matters on the CPU)
     cfg = AccuracyConfig(weights=weights, device=device, max_minutes=max_minutes, quick=quick, tag=tag, out_dir=out_dir,
-                         kinds=tuple(k.strip() for k in kinds.split(",") if k.strip()), motorcycle=not no_motorcycle)
+                         kinds=tuple(k.strip() for k in kinds.split(",") if k.strip()), motorcycle=not no_motorcycle,
+                         upscale=upscale, back_map=back_map)
     if quick:
         cfg.width, cfg.height, cfg.scenes, cfg.planes, cfg.motorcycle_downscale = 160, 128, 1, 48, 4
     if scenes is not None:

@@ -38,7 +38,7 @@ _FIELDS = {
     "grad_clip": "grad_clip",
     "amp": "amp", "log_every": "log_every", "workers": "num_workers", "lr_schedule": "lr_schedule",
     "warmup": "warmup_steps", "scene_reuse": "scene_reuse", "hypotheses": "stage1_hypothesis",
-    "wnet_only": "wnet_only", "loss_pixels": "loss_pixels",
+    "wnet_only": "wnet_only", "loss_pixels": "loss_pixels", "grain": "synthetic_grain",
 }
 
 
@@ -131,6 +131,8 @@ def resolve_config(ctx: click.Context, params: dict) -> TrainConfig:
 @click.option("--loss-pixels", type=click.Choice(LOSS_PIXELS), default=None,
               help="Pixels each source's masks are trained on: valid (default, the paper's) or seen "
                    "(synthetic data: only those the source sees; ours, see TrainConfig).")
+@click.option("--grain", type=click.FloatRange(0, 1), default=None,
+              help="Synthetic data: share of the materials with a pixel-scale grain (default 0; ours, see TrainConfig).")
 @click.option("--features", default=None, help="FPN feature channels F0,F1,F2 of a fresh network (default 32,16,8).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.pass_context

@@ -48,6 +48,18 @@ def tiny_sample(S: int, seed: int = 0, H: int = H, W: int = W) -> dict:
     }
 
 
+def tiny_cli_training(out, *options: str) -> list[float]:
+    """``ibmvs train --stage 2`` for 2 steps at 48x32 on the CPU with ``options`` added; asserts
+    that it succeeded and returns the logged losses."""
+    from ibmvs_cli.main import cli
+
+    res = CliRunner().invoke(cli, ["train", "--stage", "2", "--out", str(out), "--steps", "2", "--size", "48x32",
+                                   "--device", "cpu", "--val-scenes", "0", "--no-progress", "--features", "8,4,2",
+                                   "--iterations", "2", "--log-every", "1", *options])
+    assert res.exit_code == 0, res.output
+    return [json.loads(x)["loss"] for x in (out / "metrics.jsonl").read_text().splitlines() if '"train"' in x]
+
+
 def batch_of(*samples) -> dict:
     return {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
 

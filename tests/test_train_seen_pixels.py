@@ -9,7 +9,6 @@ import math
 import numpy as np
 import pytest
 import torch
-from click.testing import CliRunner
 
 from ibmvs import ops
 from ibmvs.data.datasets.synthetic_stream import SyntheticDataset, synthetic_sample
@@ -19,7 +18,7 @@ from ibmvs.geometry import source_visibility
 from ibmvs.train.config import TrainConfig
 from ibmvs.train.losses import ground_truth_pyramid, mask_pyramid, masked_bce, multilevel_loss
 from ibmvs.train.stages import STAGE_LOSSES, pick_sources, seen_pixels
-from tests.test_train import FakeNet, batch_of, tiny_model
+from tests.test_train import FakeNet, batch_of, tiny_cli_training, tiny_model
 
 pytestmark = pytest.mark.usefixtures("torch_ops")
 
@@ -154,13 +153,7 @@ def test_seen_needs_synthetic_data_and_the_depths(tmp_path):
 
 
 def test_cli_train_with_seen_loss_pixels(tmp_path):
-    from ibmvs_cli.main import cli
-
     out = tmp_path / "run"
-    res = CliRunner().invoke(cli, ["train", "--stage", "2", "--out", str(out), "--steps", "2", "--size", "48x32",
-                                   "--device", "cpu", "--val-scenes", "0", "--no-progress", "--features", "8,4,2",
-                                   "--iterations", "2", "--log-every", "1", "--loss-pixels", "seen", "--kinds", "room"])
-    assert res.exit_code == 0, res.output
+    losses = tiny_cli_training(out, "--loss-pixels", "seen", "--kinds", "room")
     assert json.loads((out / "config.json").read_text())["loss_pixels"] == "seen"
-    losses = [json.loads(x)["loss"] for x in (out / "metrics.jsonl").read_text().splitlines() if '"train"' in x]
     assert len(losses) == 2 and all(math.isfinite(v) and v > 0 for v in losses)

@@ -36,6 +36,7 @@ STREAM_FIELDS = (
     "stage", "data", "kinds", "kind_weights", "width", "height", "batch_size", "num_sources", "src_pool",
     "iterations", "level_weights", "stage1_hypothesis", "fusion", "prob_eps", "lr", "lr_schedule",
     "warmup_steps", "adam_betas", "grad_clip", "seed", "scene_reuse", "scene_pool", "wnet_only", "loss_pixels",
+    "synthetic_grain",
 )
 
 
@@ -195,6 +196,11 @@ class TrainConfig:
     scene_pool: int = 64
     """Synthetic data with ``scene_reuse > 1``: scenes rendered (and cached) per block."""
 
+    synthetic_grain: float = 0.0
+    """Synthetic data: share of each training scene's materials that get a low-contrast grain of
+    2 to 8 pixels per cycle (:func:`ibmvs.data.synthetic.textures.with_grain`; ours, not the
+    paper's). 0 renders the scenes as they always were; validation scenes never have it."""
+
     # ------------------------------------------------------------------------------------
     @classmethod
     def for_stage(cls, stage: int, **overrides) -> "TrainConfig":
@@ -239,6 +245,8 @@ class TrainConfig:
                      "scene_reuse", "scene_pool"):
             if int(getattr(self, name)) < 1:
                 bad(name, f"must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.synthetic_grain <= 1.0:
+            bad("synthetic_grain", f"must be in [0, 1], got {self.synthetic_grain}")
         if self.src_pool < self.num_sources:
             bad("src_pool", f"must be >= num_sources ({self.num_sources}), got {self.src_pool}")
         for name in ("val_iterations", "val_sources"):

@@ -16,13 +16,13 @@ def synthetic_seed(seed: int, index: int) -> int:
 
 
 def synthetic_sample(kind: str, scene_seed: int, num_src: int, width: int, height: int, device="cpu",
-                     src_depths: bool = False) -> dict:
-    """One synthetic sample (see :func:`ibmvs.data.synthetic.sample_training_batch`), float32:
-    the keys :data:`SAMPLE_KEYS`, and ``src_depths`` if asked for."""
+                     src_depths: bool = False, grain: float = 0.0) -> dict:
+    """One synthetic sample (see :func:`ibmvs.data.synthetic.sample_training_batch`, also for
+    ``grain``), float32: the keys :data:`SAMPLE_KEYS`, and ``src_depths`` if asked for."""
     from ibmvs.data.synthetic import sample_training_batch  # noqa: PLC0415 (rendering is heavy to import)
 
     g = torch.Generator().manual_seed(int(scene_seed))
-    s = sample_training_batch(kind, num_src, width, height, g, device)
+    s = sample_training_batch(kind, num_src, width, height, g, device, grain=grain)
     keys = SAMPLE_KEYS + (("src_depths",) if src_depths else ())
     return {k: torch.as_tensor(s[k], dtype=torch.float32, device=device) for k in keys}
 
@@ -48,13 +48,15 @@ class SyntheticDataset(Dataset):
             (:meth:`scene_number`); the rendered scenes of the current block stay cached.
         pool: scenes per block when ``reuse > 1`` (the cache holds at most this many samples).
         src_depths: also return the sources' GT depths ``src_depths [S, H, W]``.
+        grain: share of each scene's materials with a pixel-scale grain (training only; see
+            :func:`~ibmvs.data.synthetic.sample_training_batch`).
     """
 
     infinite = True
 
     def __init__(self, kinds=("object", "room"), num_src: int = 1, width: int = 320, height: int = 256, seed: int = 0,
                  kind_weights=None, device="cpu", length: int = 2**40, reuse: int = 1, pool: int = 64,
-                 src_depths: bool = False):
+                 src_depths: bool = False, grain: float = 0.0):
         if not kinds or any(k not in ("object", "room") for k in kinds):
             raise InputError(f"synthetic kinds must be 'object' and/or 'room', got {kinds}")
         if width % STRIDE or height % STRIDE or width <= 0 or height <= 0:
@@ -70,6 +72,7 @@ class SyntheticDataset(Dataset):
             raise InputError(f"scene reuse and pool must be >= 1, got {reuse}, {pool}")
         self.reuse, self.pool = int(reuse), int(pool)
         self.src_depths = bool(src_depths)
+        self.grain = float(grain)
         self._cache: dict[int, dict] = {}  # scene number -> sample, the scenes of one block
         self._cache_block = -1
 
@@ -106,10 +109,12 @@ class SyntheticDataset(Dataset):
         number = self.scene_number(index)
         kind, scene_seed = self._scene(number)
         if self.reuse == 1:
-            return synthetic_sample(kind, scene_seed, self.num_src, self.width, self.height, self.device, self.src_depths)
+            return synthetic_sample(kind, scene_seed, self.num_src, self.width, self.height, self.device, self.src_depths,
+                                    self.grain)
         block = index // (self.pool * self.reuse)
         if block != self._cache_block:
             self._cache, self._cache_block = {}, block
         if number not in self._cache:
-            self._cache[number] = synthetic_sample(kind, scene_seed, self.num_src, self.width, self.height, self.device, self.src_depths)
+            self._cache[number] = synthetic_sample(kind, scene_seed, self.num_src, self.width, self.height, self.device, self.src_depths,
+                                    self.grain)
         return self._cache[number]

@@ -10,7 +10,7 @@ Depth ranges given out:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -22,6 +22,7 @@ from .layouts import object_layout, room_layout
 from .render import render_views, sample_photometric
 from .scene import Scene
 from .sparse import SparsePoints, sample_sparse_points
+from .textures import with_grain
 
 KINDS = ("object", "room")
 _LAYOUTS = {"object": (object_layout, object_views), "room": (room_layout, room_views)}
@@ -152,8 +153,20 @@ def generate_scene(cfg: SynthConfig, device="cpu", progress=None) -> SynthScene:
     )
 
 
+def _pixel_size(rig: dict, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> float:
+    """World units per pixel of view 0 at the distance from its centre to the rig's target."""
+    if rig["kind"] == "object":
+        target = rig["target"]
+    else:
+        b = rig["target_box"]
+        target = torch.tensor([(b[0] + b[1]) / 2, (b[2] + b[3]) / 2, (b[4] + b[5]) / 2], dtype=R.dtype)
+    center = -R[0].T @ t[0]
+    return float((center - target).norm()) / float(K[0, 0, 0])
+
+
 def sample_training_batch(kind: str, num_src: int, width: int, height: int, generator: torch.Generator,
-                          device="cpu", shadows: bool = True, min_valid: float = 0.1, max_tries: int = 4) -> dict:
+                          device="cpu", shadows: bool = True, min_valid: float = 0.1, max_tries: int = 4,
+                          grain: float = 0.0) -> dict:
     """Render one training sample: a fresh random scene seen by a reference and ``num_src`` sources.
 
     Only the ``1 + num_src`` views are rendered. A scene whose reference view has fewer than
@@ -165,6 +178,9 @@ def sample_training_batch(kind: str, num_src: int, width: int, height: int, gene
         width, height: image size.
         generator: drives everything; a CPU generator is used as is, a CUDA one seeds a CPU one.
         device: where to render.
+        grain: share of the scene's materials that get a pixel-scale grain
+            (:func:`~ibmvs.data.synthetic.textures.with_grain`; a training option, ours). At 0 (the
+            default) nothing is drawn for it, and the sample is the one it always was.
     Returns:
         dict of float32 tensors on ``device``: ``ref_image [3, H, W]``, ``src_images [S, 3, H, W]``,
         ``ref_K [3, 3]``, ``src_K [S, 3, 3]``, ``rel_R [S, 3, 3]`` and ``rel_t [S, 3]`` (src from ref:
@@ -175,6 +191,8 @@ def sample_training_batch(kind: str, num_src: int, width: int, height: int, gene
         raise InputError(f"kind: must be one of {', '.join(KINDS)}, not {kind!r}")
     if num_src < 1:
         raise InputError(f"num_src: must be >= 1, not {num_src!r}")
+    if not 0.0 <= grain <= 1.0:
+        raise InputError(f"grain: must be in [0, 1], not {grain!r}")
     for name, v in (("width", width), ("height", height)):
         if not 8 <= v <= MAX_SIZE:
             raise InputError(f"{name}: must be in [8, {MAX_SIZE}], not {v!r}")
@@ -185,6 +203,8 @@ def sample_training_batch(kind: str, num_src: int, width: int, height: int, gene
     for _ in range(max_tries):
         scene64, rig = layout(g)
         K, R, t = views(g, rig, V, width, height, pairs=True)
+        if grain > 0:
+            scene64 = replace(scene64, materials=with_grain(scene64.materials, g, grain, _pixel_size(rig, K, R, t)))
         ph = sample_photometric(g, V)
         g_dev = _device_generator(g, dev)
         K, R, t = (x.to(dev, torch.float32) for x in (K, R, t))

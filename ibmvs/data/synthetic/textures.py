@@ -8,7 +8,7 @@ scikit-image is installed, plus a few procedural "dead leaves" images that are a
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import torch
@@ -42,6 +42,8 @@ class Materials:
     offset: torch.Tensor  # [M, 3] shift of the pattern
     seed: torch.Tensor  # [M] long, noise field
     detail: torch.Tensor  # [M] relative amplitude of a fine noise overlay (0 = none)
+    grain: torch.Tensor  # [M] relative amplitude of a pixel-scale grain (0 = none; see with_grain)
+    grain_freq: torch.Tensor  # [M] cycles per world unit of the grain
 
     def to(self, device, dtype=torch.float32):
         out = {}
@@ -108,7 +110,38 @@ class MaterialTable:
             offset=torch.stack([m["offset"] for m in r]),
             seed=torch.tensor([m["seed"] for m in r], dtype=torch.long),
             detail=torch.tensor([m["detail"] for m in r], dtype=torch.float64),
+            grain=torch.zeros(len(r), dtype=torch.float64),
+            grain_freq=torch.ones(len(r), dtype=torch.float64),
         )
+
+
+#: pixels per cycle of the grain at the reference view's typical depth (log-uniform)
+GRAIN_PERIOD_PX = (2.0, 8.0)
+#: relative amplitude of the grain (uniform)
+GRAIN_AMPLITUDE = (0.04, 0.2)
+
+
+def with_grain(mat: Materials, g: torch.Generator, share: float, pixel_size: float) -> Materials:
+    """The materials with a fine solid-noise grain on a random ``share`` of them (training only).
+
+    Real surfaces (concrete, wood, paint) carry low-contrast texture down to the pixel scale, which
+    the materials' patterns, drawn at the scene's feature sizes, rarely have. The grain is a solid
+    noise of the world point, so it is the same in every view; its period is ``GRAIN_PERIOD_PX``
+    pixels where a pixel covers ``pixel_size`` world units (the reference view's typical depth over
+    its focal length), and the renderer's footprint fades it where a view cannot resolve it.
+
+    Args:
+        mat: the scene's materials (CPU, float64, as built).
+        g: draws which materials get grain and its period and amplitude.
+        share: probability per material, in [0, 1].
+        pixel_size: world units per pixel at the reference view's typical depth (> 0).
+    """
+    M = mat.kind.shape[0]
+    on = torch.rand(M, generator=g, dtype=torch.float64) < share
+    lo, hi = (math.log(p * pixel_size) for p in GRAIN_PERIOD_PX)
+    period = torch.exp(lo + (hi - lo) * torch.rand(M, generator=g, dtype=torch.float64))
+    amp = GRAIN_AMPLITUDE[0] + (GRAIN_AMPLITUDE[1] - GRAIN_AMPLITUDE[0]) * torch.rand(M, generator=g, dtype=torch.float64)
+    return replace(mat, grain=torch.where(on, amp, torch.zeros_like(amp)), grain_freq=1.0 / period)
 
 
 # ---------------------------------------------------------------- texture images
@@ -291,4 +324,10 @@ def albedo(mat: Materials, idx: torch.Tensor, x: torch.Tensor, uv: torch.Tensor,
     if sel.numel():
         fine = fbm(xs[sel] * 4.0 + 31.0, seed[sel] + 7, octaves=2, footprint=fpl[sel] * 4.0)
         out[sel] = out[sel] * (1.0 + 2.0 * detail[sel, None] * fine[:, None])
+    grain = mat.grain[idx].to(x.dtype)
+    sel = torch.nonzero(grain > 0)[:, 0]
+    if sel.numel():
+        gf = mat.grain_freq[idx[sel]].to(x.dtype)
+        n = fbm(x[sel] * gf[:, None] + 17.0, seed[sel] + 13, octaves=3, footprint=fp[sel] * gf)
+        out[sel] = out[sel] * (1.0 + 2.0 * grain[sel, None] * n[:, None])
     return out.clamp(0.0, 1.0)

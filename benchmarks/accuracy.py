@@ -52,7 +52,7 @@ from ibmvs.baselines import plane_sweep_depth
 from ibmvs.data.datasets import TRAIN_SEED_BASE, VALIDATION_SEEDS, synthetic_sample
 from ibmvs.device import keep_freed_host_memory
 from ibmvs.errors import IbmvsError, InputError
-from ibmvs.eval.depth import depth_metrics
+from ibmvs.eval.depth import depth_metrics, resize_nearest
 from ibmvs.geometry import scale_intrinsics
 from ibmvs.io import atomic_write_text, strict_json
 from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, ViewCameras, estimate_depth, load_model
@@ -62,6 +62,8 @@ REPO = Path(__file__).resolve().parents[1]
 KIND_SEED_OFFSET = {"object": 0, "room": 50_000}
 #: The issue's aims for the share of pixels under 1 % (T = 9): objects and rooms.
 AIMS = {"object": 0.85, "room": 0.75}
+#: Choices of AccuracyConfig.back_map.
+BACK_MAPS = ("area", "nearest")
 
 
 @dataclass
@@ -122,8 +124,8 @@ class AccuracyConfig:
 
     back_map: str = "area"
     """How magnified depth maps come back to the GT grid: ``area`` (inverse depth area-averaged) or
-    ``centre`` (the sample at each GT pixel's centre; odd integer ``upscale`` only), which mixes no
-    depths across an edge."""
+    ``nearest`` (:func:`ibmvs.eval.depth.resize_nearest`: the sample that contains each GT pixel's
+    centre, for an odd integer ``upscale`` the one centred on it), which mixes no depths across an edge."""
 
     max_minutes: float = 8.0
     """Wall-clock budget (0 = none): no new scene starts after it (so one command of 10 minutes
@@ -155,10 +157,8 @@ class AccuracyConfig:
             raise InputError(f"--planes >= 2 and an odd --window are required, got {self.planes}, {self.window}")
         if not 1.0 <= self.upscale <= 4.0:
             raise InputError(f"--upscale: must be in [1, 4], got {self.upscale}")
-        if self.back_map not in ("area", "centre"):
-            raise InputError(f"--back-map: must be area or centre, got {self.back_map!r}")
-        if self.back_map == "centre" and (self.upscale != int(self.upscale) or int(self.upscale) % 2 == 0):
-            raise InputError(f"--back-map centre needs an odd integer --upscale, got {self.upscale}")
+        if self.back_map not in BACK_MAPS:
+            raise InputError(f"--back-map: must be one of {', '.join(BACK_MAPS)}, got {self.back_map!r}")
         if self.motorcycle_downscale < 1:
             raise InputError(f"motorcycle_downscale must be >= 1, got {self.motorcycle_downscale}")
         if self.max_minutes < 0:
@@ -214,14 +214,13 @@ def to_gt_grid(depth: np.ndarray, height: int, width: int, mode: str = "area") -
     """A depth map ``[h, w]`` on the ``[height, width]`` grid. ``area``: its inverse depth
     area-averaged (antialiased bilinear, the pixel-centre convention of :func:`upscale_sample`); a
     pixel that averages in a missing estimate (0) comes out too deep, one with none at all stays 0.
-    ``centre``: the sample at each pixel's centre, for ``h = k * height`` with k odd."""
+    ``nearest``: :func:`ibmvs.eval.depth.resize_nearest`."""
+    if mode not in BACK_MAPS:
+        raise ValueError(f"back-mapping must be one of {BACK_MAPS}, got {mode!r}")
     if depth.shape == (height, width):
         return depth
-    if mode == "centre":
-        k = depth.shape[0] // height
-        if k % 2 == 0 or depth.shape != (k * height, k * width):
-            raise ValueError(f"centre back-mapping needs an odd integer factor, got {depth.shape} -> {(height, width)}")
-        return np.ascontiguousarray(depth[k // 2::k, k // 2::k])
+    if mode == "nearest":
+        return resize_nearest(depth, height, width)
     d = torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float64))
     inv = torch.where(d > 0, 1.0 / d.clamp_min(1e-12), torch.zeros_like(d))[None, None]
     inv = F.interpolate(inv, size=(height, width), mode="bilinear", align_corners=False, antialias=True)[0, 0]
@@ -468,8 +467,8 @@ def run(cfg: AccuracyConfig, command: str = "") -> dict:
 @click.option("--out-dir", default=AccuracyConfig.out_dir, show_default=True, help="Folder of the result file.")
 @click.option("--upscale", type=float, default=1.0, show_default=True,
               help="Magnify both methods' input images by this factor; the depth maps are compared on the GT grid.")
-@click.option("--back-map", type=click.Choice(["area", "centre"]), default="area", show_default=True,
-              help="With --upscale: depth back to the GT grid by area-averaging, or the GT pixel centre's sample (odd factors).")
+@click.option("--back-map", type=click.Choice(BACK_MAPS), default="area", show_default=True,
+              help="With --upscale: depth back to the GT grid by area-averaging, or the sample at each GT pixel's centre.")
 @click.option("--coarse-start", default="none", show_default=True,
               help="FACTOR:ITERATIONS[,...]: the network's first iterations on downscaled images; auto: "
                    "reconstruct's default, by image size; none: the paper's algorithm.")

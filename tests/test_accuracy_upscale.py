@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from ibmvs.errors import InputError
 from ibmvs.geometry import backproject, pixel_centers, project, transform
 from tests.benchmark_script import load_benchmark
 
@@ -44,6 +45,7 @@ def test_upscaled_cameras_project_a_point_to_the_scaled_pixel():
     u = acc.upscale_sample(s, 2.0)
     uv = torch.tensor([[[7.5, 3.5], [20.25, 13.0]]], dtype=torch.float64)
     X = backproject(uv, torch.tensor([[2.0, 3.0]], dtype=torch.float64), torch.linalg.inv(s["ref_K"].double())[None])
+
     def in_source(sc):
         return project(transform(X, sc["rel_R"].double(), sc["rel_t"].double()), sc["src_K"].double())[0]
 
@@ -72,15 +74,16 @@ def test_to_gt_grid_is_exact_for_linear_inverse_depth_and_keeps_missing_pixels_m
     assert acc.to_gt_grid(same, H, W) is same
 
 
-def test_centre_back_mapping_takes_the_sample_at_the_gt_pixel_centre():
+def test_nearest_back_mapping_takes_the_sample_centred_on_each_gt_pixel():
     H, W, k = 4, 5, 3
     fine = np.arange(H * k * W * k, dtype=np.float64).reshape(H * k, W * k) + 1.0
-    got = acc.to_gt_grid(fine, H, W, "centre")
+    got = acc.to_gt_grid(fine, H, W, "nearest")
     # GT pixel (i, j) has its centre at ((j + 0.5) k, (i + 0.5) k) in fine pixels: fine pixel (k i + 1, k j + 1)
     assert got.shape == (H, W) and all(got[i, j] == fine[k * i + 1, k * j + 1] for i in range(H) for j in range(W))
-    with pytest.raises(ValueError, match="odd"):
-        acc.to_gt_grid(np.ones((8, 10)), 4, 5, "centre")
-    with pytest.raises(Exception, match="odd integer"):
+    # at an even factor it still takes one sample, never a mix across an edge
+    edge = np.where(np.arange(2 * W)[None, :] < W, 1.0, 4.0).repeat(2 * H, 0)
+    assert set(np.unique(acc.to_gt_grid(edge, H, W, "nearest"))) == {1.0, 4.0}
+    with pytest.raises(InputError, match="--back-map"):
         acc.AccuracyConfig(upscale=2.0, back_map="centre").validate()
 
 
@@ -94,5 +97,5 @@ def test_quick_run_with_upscale_records_the_input_size(tmp_path):
     saved = json.loads((tmp_path / "accuracy_t.json").read_text())
     assert saved["config"]["upscale"] == 1.5
     assert {"ibmvs T=2", "plane sweep"} <= set(view["methods"])
-    with pytest.raises(Exception, match="--upscale"):
+    with pytest.raises(InputError, match="--upscale"):
         acc.AccuracyConfig(upscale=0.5).validate()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -45,9 +46,8 @@ def test_grain_is_band_limited_by_the_pixel_footprint():
     """Sharp (footprint 0): the grain modulates the albedo by about its amplitude. A footprint of one
     grain period or more (every octave at <= 1 pixel per cycle, band_limit = 0): no grain at all."""
     mat = textures.with_grain(_materials(), torch.Generator().manual_seed(3), 1.0, 0.01)
-    mat = textures.Materials(**{**mat.__dict__, "grain": torch.full_like(mat.grain, 0.2),
-                                "grain_freq": torch.full_like(mat.grain_freq, 50.0)})
-    plain = textures.Materials(**{**mat.__dict__, "grain": torch.zeros_like(mat.grain)})
+    mat = replace(mat, grain=torch.full_like(mat.grain, 0.2), grain_freq=torch.full_like(mat.grain_freq, 50.0))
+    plain = replace(mat, grain=torch.zeros_like(mat.grain))
     n = 4000
     g = torch.Generator().manual_seed(4)
     x = torch.rand(n, 3, generator=g, dtype=torch.float64)

@@ -1,5 +1,5 @@
 """One magnified run of the network (and of the plane sweep) per scene, its depth brought back to the GT grid both
-ways (area-averaged inverse depth; the GT pixel centre's sample); under 1 / 2 / 5 %, T = 8, 2:2."""
+ways (area-averaged inverse depth; the sample centred on each GT pixel); under 1 / 2 / 5 %, T = 8, 2:2."""
 import sys, time, torch, numpy as np
 sys.path.insert(0, "benchmarks")  # run from the repository root
 from accuracy import run_network, upscale_sample, to_gt_grid
@@ -21,7 +21,7 @@ for data, seed in jobs:
     t0 = time.time()
     d = run_network(model, upscale_sample(s, float(k)), (8,), torch.device("cpu"), parse_coarse_start(CS))[0][8]
     out = []
-    for mode in ("area", "centre") if k % 2 else ("area",):
+    for mode in ("area", "nearest") if k % 2 else ("area",):
         r = np.abs(to_gt_grid(d, *gt.shape, mode) - gt)[v] / gt[v]
         out.append("%s %.1f/%.1f/%.1f %.4f" % (mode, 100 * (r < .01).mean(), 100 * (r < .02).mean(), 100 * (r < .05).mean(), r.mean()))
     print(data, seed, f"x{k}", CS, " | ".join(out), "(%.0f s)" % (time.time() - t0), flush=True)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 import torch
 
 from ...errors import InputError
-from ...geometry import relative_pose
+from ...geometry import camera_center, relative_pose
 from . import sampling as rs
 from .cameras import object_views, room_views
 from .layouts import object_layout, room_layout
@@ -160,8 +160,7 @@ def _pixel_size(rig: dict, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor) ->
     else:
         b = rig["target_box"]
         target = torch.tensor([(b[0] + b[1]) / 2, (b[2] + b[3]) / 2, (b[4] + b[5]) / 2], dtype=R.dtype)
-    center = -R[0].T @ t[0]
-    return float((center - target).norm()) / float(K[0, 0, 0])
+    return float((camera_center(R[0], t[0]) - target).norm()) / float(K[0, 0, 0])
 
 
 def sample_training_batch(kind: str, num_src: int, width: int, height: int, generator: torch.Generator,

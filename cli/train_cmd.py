@@ -39,6 +39,7 @@ _FIELDS = {
     "amp": "amp", "log_every": "log_every", "workers": "num_workers", "lr_schedule": "lr_schedule",
     "warmup": "warmup_steps", "scene_reuse": "scene_reuse", "hypotheses": "stage1_hypothesis",
     "wnet_only": "wnet_only", "loss_pixels": "loss_pixels", "grain": "synthetic_grain",
+    "narrow": "synthetic_narrow", "finer": "synthetic_finer",
 }
 
 
@@ -133,6 +134,11 @@ def resolve_config(ctx: click.Context, params: dict) -> TrainConfig:
                    "(synthetic data: only those the source sees; ours, see TrainConfig).")
 @click.option("--grain", type=click.FloatRange(0, 1), default=None,
               help="Synthetic data: share of the materials with a pixel-scale grain (default 0; ours, see TrainConfig).")
+@click.option("--narrow", type=click.FloatRange(0, 1), default=None,
+              help="Synthetic data: share of the samples with sources moved towards the reference by 0.2-1x "
+                   "(default 0; ours, see TrainConfig).")
+@click.option("--finer", type=click.FloatRange(0, 1), default=None,
+              help="Synthetic data: share of the materials with 1.5-4x finer patterns (default 0; ours, see TrainConfig).")
 @click.option("--features", default=None, help="FPN feature channels F0,F1,F2 of a fresh network (default 32,16,8).")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.pass_context

@@ -1,23 +1,17 @@
 """The pixel-scale grain of training scenes (TrainConfig.synthetic_grain, textures.with_grain): its
 draws, its anti-aliasing against the analytic band limit, that it leaves the geometry and the
-default stream alone, and that the option reaches a training run."""
+default stream alone (its config and CLI: tests/test_synthetic_training_options.py)."""
 from __future__ import annotations
 
-import json
-import math
 from dataclasses import replace
 
 import pytest
 import torch
-from click.testing import CliRunner
 
-from ibmvs.data.datasets.synthetic_stream import SyntheticDataset
 from ibmvs.data.synthetic import sample_training_batch
 from ibmvs.data.synthetic import textures
 from ibmvs.data.synthetic.layouts import room_layout
 from ibmvs.errors import InputError
-from ibmvs.train.config import STREAM_FIELDS, TrainConfig
-from tests.test_train import tiny_cli_training
 
 
 def _materials(seed: int = 0) -> textures.Materials:
@@ -74,30 +68,3 @@ def test_grain_changes_appearance_not_geometry_and_zero_is_the_old_stream():
     assert (a["ref_image"] - c["ref_image"]).abs().mean() > 1e-3
     with pytest.raises(InputError, match="grain"):
         sample_training_batch("room", 1, 64, 48, torch.Generator().manual_seed(7), grain=1.5)
-
-
-def test_dataset_and_config_carry_the_grain():
-    plain = SyntheticDataset(("room",), 1, 32, 32, seed=4)
-    grainy = SyntheticDataset(("room",), 1, 32, 32, seed=4, grain=1.0)
-    assert torch.equal(plain[0]["ref_depth"], grainy[0]["ref_depth"])
-    assert not torch.equal(plain[0]["ref_image"], grainy[0]["ref_image"])
-    assert "synthetic_grain" in STREAM_FIELDS  # a resumed run must not change it
-    cfg = TrainConfig.for_stage(3)
-    assert cfg.stream_differences(TrainConfig.for_stage(3, synthetic_grain=0.5)) == ["synthetic_grain"]
-    with pytest.raises(InputError, match="synthetic_grain"):
-        TrainConfig.for_stage(3, synthetic_grain=-0.1).validate()
-    # a config saved before the field existed loads with the grain off
-    d = cfg.to_dict()
-    del d["synthetic_grain"]
-    assert TrainConfig.from_dict(d).synthetic_grain == 0.0
-
-
-def test_cli_train_with_grain(tmp_path):
-    from ibmvs_cli.main import cli
-
-    out = tmp_path / "run"
-    losses = tiny_cli_training(out, "--grain", "0.5", "--kinds", "room")
-    assert json.loads((out / "config.json").read_text())["synthetic_grain"] == 0.5
-    assert len(losses) == 2 and all(math.isfinite(v) and v > 0 for v in losses)
-    bad = CliRunner().invoke(cli, ["train", "--stage", "2", "--out", str(tmp_path / "r2"), "--grain", "2"])
-    assert bad.exit_code == 2 and "--grain" in bad.output

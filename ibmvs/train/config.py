@@ -36,7 +36,7 @@ STREAM_FIELDS = (
     "stage", "data", "kinds", "kind_weights", "width", "height", "batch_size", "num_sources", "src_pool",
     "iterations", "level_weights", "stage1_hypothesis", "fusion", "prob_eps", "lr", "lr_schedule",
     "warmup_steps", "adam_betas", "grad_clip", "seed", "scene_reuse", "scene_pool", "wnet_only", "loss_pixels",
-    "synthetic_grain",
+    "synthetic_grain", "synthetic_narrow", "synthetic_finer",
 )
 
 
@@ -201,6 +201,17 @@ class TrainConfig:
     2 to 8 pixels per cycle (:func:`ibmvs.data.synthetic.textures.with_grain`; ours, not the
     paper's). 0 renders the scenes as they always were; validation scenes never have it."""
 
+    synthetic_narrow: float = 0.0
+    """Synthetic data: share of the training samples whose sources are moved towards the reference by
+    a factor of 0.2 to 1 (:func:`ibmvs.data.synthetic.cameras.shrink_baselines`; ours, not the paper's):
+    depth ranges that span fewer pixels along the epipolar lines, as on a narrow-baseline pair. 0 renders
+    the samples as they always were; validation scenes never have it."""
+
+    synthetic_finer: float = 0.0
+    """Synthetic data: share of each training scene's materials whose patterns are made 1.5 to 4 times
+    finer (:func:`ibmvs.data.synthetic.textures.with_finer_patterns`; ours, not the paper's). 0 renders
+    the scenes as they always were; validation scenes never have it."""
+
     # ------------------------------------------------------------------------------------
     @classmethod
     def for_stage(cls, stage: int, **overrides) -> "TrainConfig":
@@ -247,6 +258,10 @@ class TrainConfig:
                 bad(name, f"must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.synthetic_grain <= 1.0:
             bad("synthetic_grain", f"must be in [0, 1], got {self.synthetic_grain}")
+        if not 0.0 <= self.synthetic_narrow <= 1.0:
+            bad("synthetic_narrow", f"must be in [0, 1], got {self.synthetic_narrow}")
+        if not 0.0 <= self.synthetic_finer <= 1.0:
+            bad("synthetic_finer", f"must be in [0, 1], got {self.synthetic_finer}")
         if self.src_pool < self.num_sources:
             bad("src_pool", f"must be >= num_sources ({self.num_sources}), got {self.src_pool}")
         for name in ("val_iterations", "val_sources"):

@@ -95,7 +95,7 @@ def build_dataset(cfg: TrainConfig, device: torch.device):
     if cfg.data == "synthetic":
         return SyntheticDataset(cfg.kinds, cfg.num_sources, cfg.width, cfg.height, cfg.seed, cfg.kind_weights, device,
                                 reuse=cfg.scene_reuse, pool=cfg.scene_pool, src_depths=cfg.loss_pixels == "seen",
-                                grain=cfg.synthetic_grain)
+                                grain=cfg.synthetic_grain, narrow=cfg.synthetic_narrow, finer=cfg.synthetic_finer)
     return open_dataset(cfg.data, num_src=cfg.num_sources, src_pool=cfg.src_pool, width=cfg.width,
                         height=cfg.height, seed=cfg.seed)
 

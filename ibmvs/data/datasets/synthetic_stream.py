@@ -16,13 +16,13 @@ def synthetic_seed(seed: int, index: int) -> int:
 
 
 def synthetic_sample(kind: str, scene_seed: int, num_src: int, width: int, height: int, device="cpu",
-                     src_depths: bool = False, grain: float = 0.0) -> dict:
+                     src_depths: bool = False, grain: float = 0.0, narrow: float = 0.0, finer: float = 0.0) -> dict:
     """One synthetic sample (see :func:`ibmvs.data.synthetic.sample_training_batch`, also for
-    ``grain``), float32: the keys :data:`SAMPLE_KEYS`, and ``src_depths`` if asked for."""
+    ``grain``, ``narrow`` and ``finer``), float32: the keys :data:`SAMPLE_KEYS`, and ``src_depths`` if asked for."""
     from ibmvs.data.synthetic import sample_training_batch  # noqa: PLC0415 (rendering is heavy to import)
 
     g = torch.Generator().manual_seed(int(scene_seed))
-    s = sample_training_batch(kind, num_src, width, height, g, device, grain=grain)
+    s = sample_training_batch(kind, num_src, width, height, g, device, grain=grain, narrow=narrow, finer=finer)
     keys = SAMPLE_KEYS + (("src_depths",) if src_depths else ())
     return {k: torch.as_tensor(s[k], dtype=torch.float32, device=device) for k in keys}
 
@@ -50,13 +50,15 @@ class SyntheticDataset(Dataset):
         src_depths: also return the sources' GT depths ``src_depths [S, H, W]``.
         grain: share of each scene's materials with a pixel-scale grain (training only; see
             :func:`~ibmvs.data.synthetic.sample_training_batch`).
+        narrow: share of the samples with narrowed source baselines (training only; the same).
+        finer: share of each scene's materials with finer patterns (training only; the same).
     """
 
     infinite = True
 
     def __init__(self, kinds=("object", "room"), num_src: int = 1, width: int = 320, height: int = 256, seed: int = 0,
                  kind_weights=None, device="cpu", length: int = 2**40, reuse: int = 1, pool: int = 64,
-                 src_depths: bool = False, grain: float = 0.0):
+                 src_depths: bool = False, grain: float = 0.0, narrow: float = 0.0, finer: float = 0.0):
         if not kinds or any(k not in ("object", "room") for k in kinds):
             raise InputError(f"synthetic kinds must be 'object' and/or 'room', got {kinds}")
         if width % STRIDE or height % STRIDE or width <= 0 or height <= 0:
@@ -73,6 +75,8 @@ class SyntheticDataset(Dataset):
         self.reuse, self.pool = int(reuse), int(pool)
         self.src_depths = bool(src_depths)
         self.grain = float(grain)
+        self.narrow = float(narrow)
+        self.finer = float(finer)
         self._cache: dict[int, dict] = {}  # scene number -> sample, the scenes of one block
         self._cache_block = -1
 
@@ -110,11 +114,11 @@ class SyntheticDataset(Dataset):
         kind, scene_seed = self._scene(number)
         if self.reuse == 1:
             return synthetic_sample(kind, scene_seed, self.num_src, self.width, self.height, self.device, self.src_depths,
-                                    self.grain)
+                                    self.grain, self.narrow, self.finer)
         block = index // (self.pool * self.reuse)
         if block != self._cache_block:
             self._cache, self._cache_block = {}, block
         if number not in self._cache:
             self._cache[number] = synthetic_sample(kind, scene_seed, self.num_src, self.width, self.height, self.device, self.src_depths,
-                                    self.grain)
+                                    self.grain, self.narrow, self.finer)
         return self._cache[number]

@@ -9,6 +9,7 @@ import math
 
 import torch
 
+from ...geometry import camera_center
 from . import sampling as rs
 
 #: horizontal field of view of a scene, degrees (each view zooms by up to +-3 % around it)
@@ -132,3 +133,15 @@ def room_views(g: torch.Generator, rig: dict, num_views: int, width: int, height
         centers = [centers[i] for i in order]
         targets = [targets[i] for i in order]
     return _finish(g, centers, targets, width, height)
+
+
+def shrink_baselines(R: torch.Tensor, t: torch.Tensor, factor: float) -> torch.Tensor:
+    """Translations ``[V, 3]`` that move every view's centre towards view 0's by ``factor``
+    (``C_v -> C_0 + factor (C_v - C_0)``; orientations ``R [V, 3, 3]`` kept; view 0 unchanged).
+
+    A factor under 1 narrows the baselines of a reference (view 0) and its sources, and with them
+    the epipolar length, in pixels, of a depth range.
+    """
+    c = camera_center(R, t)  # [V, 3]
+    c = c[:1] + factor * (c - c[:1])
+    return -(R @ c.unsqueeze(-1)).squeeze(-1)

@@ -17,12 +17,12 @@ import torch
 from ...errors import InputError
 from ...geometry import camera_center, relative_pose
 from . import sampling as rs
-from .cameras import object_views, room_views
+from .cameras import object_views, room_views, shrink_baselines
 from .layouts import object_layout, room_layout
 from .render import render_views, sample_photometric
 from .scene import Scene
 from .sparse import SparsePoints, sample_sparse_points
-from .textures import with_grain
+from .textures import with_finer_patterns, with_grain
 
 KINDS = ("object", "room")
 _LAYOUTS = {"object": (object_layout, object_views), "room": (room_layout, room_views)}
@@ -30,6 +30,8 @@ _LAYOUTS = {"object": (object_layout, object_views), "room": (room_layout, room_
 DEPTH_MARGIN_RANGE = (0.02, 0.25)
 #: margin of SynthScene.depth_ranges
 SCENE_DEPTH_MARGIN = 0.05
+#: factors (log-uniform) by which sample_training_batch(narrow=...) shrinks a sample's source baselines
+NARROW_BASELINE_RANGE = (0.2, 1.0)
 MAX_SIZE = 8192
 
 
@@ -165,7 +167,7 @@ def _pixel_size(rig: dict, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor) ->
 
 def sample_training_batch(kind: str, num_src: int, width: int, height: int, generator: torch.Generator,
                           device="cpu", shadows: bool = True, min_valid: float = 0.1, max_tries: int = 4,
-                          grain: float = 0.0) -> dict:
+                          grain: float = 0.0, narrow: float = 0.0, finer: float = 0.0) -> dict:
     """Render one training sample: a fresh random scene seen by a reference and ``num_src`` sources.
 
     Only the ``1 + num_src`` views are rendered. A scene whose reference view has fewer than
@@ -180,6 +182,13 @@ def sample_training_batch(kind: str, num_src: int, width: int, height: int, gene
         grain: share of the scene's materials that get a pixel-scale grain
             (:func:`~ibmvs.data.synthetic.textures.with_grain`; a training option, ours). At 0 (the
             default) nothing is drawn for it, and the sample is the one it always was.
+        narrow: probability that the sample's sources are moved towards the reference by a factor
+            drawn log-uniformly in :data:`NARROW_BASELINE_RANGE` (:func:`~ibmvs.data.synthetic.cameras.shrink_baselines`;
+            a training option, ours): shorter epipolar spans of the depth range, so finer decisions in
+            pixels. At 0 (the default) nothing is drawn for it.
+        finer: share of the scene's materials whose patterns are made 1.5-4 times finer
+            (:func:`~ibmvs.data.synthetic.textures.with_finer_patterns`; a training option, ours). At 0
+            (the default) nothing is drawn for it.
     Returns:
         dict of float32 tensors on ``device``: ``ref_image [3, H, W]``, ``src_images [S, 3, H, W]``,
         ``ref_K [3, 3]``, ``src_K [S, 3, 3]``, ``rel_R [S, 3, 3]`` and ``rel_t [S, 3]`` (src from ref:
@@ -192,6 +201,10 @@ def sample_training_batch(kind: str, num_src: int, width: int, height: int, gene
         raise InputError(f"num_src: must be >= 1, not {num_src!r}")
     if not 0.0 <= grain <= 1.0:
         raise InputError(f"grain: must be in [0, 1], not {grain!r}")
+    if not 0.0 <= narrow <= 1.0:
+        raise InputError(f"narrow: must be in [0, 1], not {narrow!r}")
+    if not 0.0 <= finer <= 1.0:
+        raise InputError(f"finer: must be in [0, 1], not {finer!r}")
     for name, v in (("width", width), ("height", height)):
         if not 8 <= v <= MAX_SIZE:
             raise InputError(f"{name}: must be in [8, {MAX_SIZE}], not {v!r}")
@@ -202,6 +215,10 @@ def sample_training_batch(kind: str, num_src: int, width: int, height: int, gene
     for _ in range(max_tries):
         scene64, rig = layout(g)
         K, R, t = views(g, rig, V, width, height, pairs=True)
+        if narrow > 0 and rs.bernoulli(g, narrow):
+            t = shrink_baselines(R, t, rs.log_uniform_f(g, *NARROW_BASELINE_RANGE))
+        if finer > 0:
+            scene64 = replace(scene64, materials=with_finer_patterns(scene64.materials, g, finer))
         if grain > 0:
             scene64 = replace(scene64, materials=with_grain(scene64.materials, g, grain, _pixel_size(rig, K, R, t)))
         ph = sample_photometric(g, V)

@@ -144,6 +144,30 @@ def with_grain(mat: Materials, g: torch.Generator, share: float, pixel_size: flo
     return replace(mat, grain=torch.where(on, amp, torch.zeros_like(amp)), grain_freq=1.0 / period)
 
 
+#: factor (log-uniform) by which with_finer_patterns raises a material's pattern frequency
+FINER_PATTERN_FACTOR = (1.5, 4.0)
+
+
+def with_finer_patterns(mat: Materials, g: torch.Generator, share: float) -> Materials:
+    """The materials with the patterns of a random ``share`` of them made finer (training only).
+
+    The chosen materials' pattern frequencies (noise, patterns, image textures and their detail
+    overlay) are multiplied by a factor drawn log-uniformly in ``FINER_PATTERN_FACTOR``: the same
+    surfaces and colours with smaller features, down to the pixels where the renderer's footprint
+    fades them.
+
+    Args:
+        mat: the scene's materials (CPU, float64, as built).
+        g: draws which materials change and by how much.
+        share: probability per material, in [0, 1].
+    """
+    M = mat.kind.shape[0]
+    on = torch.rand(M, generator=g, dtype=torch.float64) < share
+    lo, hi = (math.log(f) for f in FINER_PATTERN_FACTOR)
+    factor = torch.exp(lo + (hi - lo) * torch.rand(M, generator=g, dtype=torch.float64))
+    return replace(mat, freq=torch.where(on, mat.freq * factor, mat.freq))
+
+
 # ---------------------------------------------------------------- texture images
 def _skimage_textures() -> list[np.ndarray]:
     try:

@@ -124,21 +124,14 @@ if has train; then
     cp "$RUN/$s/metrics.jsonl" "$LOG/metrics_$s.jsonl" 2>/dev/null; cp "$RUN/$s/config.json" "$LOG/config_$s.json" 2>/dev/null
   done
   # stage 2's checkpoint too (mean fusion), in case stage 3's W-Net turns out no better than the mean
-  python3 - "$RUN" "$OUT" $RAN <<'PY'
-import sys, torch, pathlib
-run, out, ran = pathlib.Path(sys.argv[1]), pathlib.Path(sys.argv[2]), set(sys.argv[3:])
-for stage, name, files in (("s3", "weights_fp16.pt", ("final.pt", "last.pt")), ("s2", "weights_s2_fp16.pt", ("final.pt", "last.pt")),
-                           ("s3", "weights_best_fp16.pt", ("best.pt",)), ("s2", "weights_s2_best_fp16.pt", ("best.pt",))):
-    cands = [run / stage / f for f in files if stage in ran and (run / stage / f).is_file()]
-    if not cands:
-        continue
-    p = torch.load(cands[0], map_location="cpu", weights_only=True)
-    keep = {k: p[k] for k in ("format", "version", "config", "state_dict", "step", "stage") if k in p}
-    keep["state_dict"] = {k: (v.half() if v.is_floating_point() else v) for k, v in p["state_dict"].items()}
-    keep["source"] = str(cands[0])
-    torch.save(keep, out / name)
-    print("exported", cands[0], "step", p.get("step"), "score", p.get("score"), "->", name)
-PY
+  for job in "s3 weights_fp16.pt final.pt,last.pt" "s2 weights_s2_fp16.pt final.pt,last.pt" \
+             "s3 weights_best_fp16.pt best.pt" "s2 weights_s2_best_fp16.pt best.pt"; do
+    read -r st name files <<< "$job"
+    case " $RAN " in *" $st "*) ;; *) continue ;; esac
+    for f in ${files//,/ }; do  # export only where the run left one of the files
+      [ -f "$RUN/$st/$f" ] && { python3 benchmarks/export_weights.py "$RUN/$st" "$OUT/$name" --files "$files"; break; }
+    done
+  done
   pack
 fi
 

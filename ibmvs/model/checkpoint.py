@@ -49,6 +49,21 @@ def read_checkpoint(path) -> dict:
     return payload
 
 
+#: entries of a training checkpoint that an exported copy keeps (the optimiser state and the like are dropped)
+EXPORT_KEYS = ("format", "version", "config", "state_dict", "step", "stage")
+
+
+def half_precision_copy(path) -> dict:
+    """The checkpoint at ``path`` for shipping or carrying: its :data:`EXPORT_KEYS`, the floating-point
+    weights in float16 (other entries as they are), and ``source = str(path)``. Shipped weights are
+    stored so, at half the size; :func:`load_model` casts them back to float32."""
+    payload = read_checkpoint(path)
+    out = {k: payload[k] for k in EXPORT_KEYS if k in payload}
+    out["state_dict"] = {k: (v.half() if v.is_floating_point() else v) for k, v in payload["state_dict"].items()}
+    out["source"] = str(path)
+    return out
+
+
 def average_checkpoints(paths, weights=None) -> dict:
     """Checkpoint whose floating-point weights are the element-wise (weighted) mean of those of ``paths``.
 

@@ -25,6 +25,11 @@ def log_uniform_f(g: torch.Generator, lo: float, hi: float) -> float:
     return math.exp(uniform_f(g, math.log(lo), math.log(hi)))
 
 
+def log_uniform(g: torch.Generator, lo: float, hi: float, shape=()) -> torch.Tensor:
+    """Log-uniform draws in ``[lo, hi)`` (``lo > 0``) as a float64 tensor of ``shape``."""
+    return torch.exp(uniform(g, math.log(lo), math.log(hi), shape))
+
+
 def randint(g: torch.Generator, lo: int, hi: int) -> int:
     """One integer in ``[lo, hi]`` (both inclusive)."""
     return int(torch.randint(lo, hi + 1, (1,), generator=g))

@@ -137,10 +137,9 @@ def with_grain(mat: Materials, g: torch.Generator, share: float, pixel_size: flo
         pixel_size: world units per pixel at the reference view's typical depth (> 0).
     """
     M = mat.kind.shape[0]
-    on = torch.rand(M, generator=g, dtype=torch.float64) < share
-    lo, hi = (math.log(p * pixel_size) for p in GRAIN_PERIOD_PX)
-    period = torch.exp(lo + (hi - lo) * torch.rand(M, generator=g, dtype=torch.float64))
-    amp = GRAIN_AMPLITUDE[0] + (GRAIN_AMPLITUDE[1] - GRAIN_AMPLITUDE[0]) * torch.rand(M, generator=g, dtype=torch.float64)
+    on = rs.uniform(g, 0.0, 1.0, (M,)) < share
+    period = rs.log_uniform(g, GRAIN_PERIOD_PX[0] * pixel_size, GRAIN_PERIOD_PX[1] * pixel_size, (M,))
+    amp = rs.uniform(g, *GRAIN_AMPLITUDE, (M,))
     return replace(mat, grain=torch.where(on, amp, torch.zeros_like(amp)), grain_freq=1.0 / period)
 
 
@@ -162,9 +161,8 @@ def with_finer_patterns(mat: Materials, g: torch.Generator, share: float) -> Mat
         share: probability per material, in [0, 1].
     """
     M = mat.kind.shape[0]
-    on = torch.rand(M, generator=g, dtype=torch.float64) < share
-    lo, hi = (math.log(f) for f in FINER_PATTERN_FACTOR)
-    factor = torch.exp(lo + (hi - lo) * torch.rand(M, generator=g, dtype=torch.float64))
+    on = rs.uniform(g, 0.0, 1.0, (M,)) < share
+    factor = rs.log_uniform(g, *FINER_PATTERN_FACTOR, (M,))
     return replace(mat, freq=torch.where(on, mat.freq * factor, mat.freq))
 
 

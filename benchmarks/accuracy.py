@@ -26,6 +26,7 @@ Usage::
     python benchmarks/accuracy.py --weights runs/s3/final.pt --scenes 8 --max-minutes 8
     python benchmarks/accuracy.py --quick --device cpu --weights untrained   # smoke test, not a measurement
     python benchmarks/accuracy.py --upscale 2 --coarse-start 2:2   # both methods on inputs magnified 2x
+    python benchmarks/accuracy.py --coarse-start 2:2 --fine-end 2:3   # the network's last 3 iterations magnified 2x
 
 Writes ``benchmarks/results/accuracy_<tag>.json`` (after every scene, so an interrupted run keeps
 what it measured) and prints a markdown table.
@@ -56,7 +57,8 @@ from ibmvs.eval.depth import depth_metrics, resize_nearest
 from ibmvs.geometry import scale_intrinsics
 from ibmvs.io import atomic_write_text, strict_json
 from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, ViewCameras, estimate_depth, load_model
-from ibmvs.model.coarse_start import CoarseStart, check_coarse_start, parse_coarse_start, resolve_coarse_start
+from ibmvs.model.coarse_start import (CoarseStart, FineEndSpec, check_coarse_start, parse_coarse_start, parse_fine_end,
+                                      resolve_coarse_start, resolve_fine_end)
 
 REPO = Path(__file__).resolve().parents[1]
 KIND_SEED_OFFSET = {"object": 0, "room": 50_000}
@@ -98,6 +100,11 @@ class AccuracyConfig:
     coarse_start: CoarseStart = ()
     """The network's first iterations on downscaled images (``--coarse-start 2:3``, or ``auto``, as
     reconstruct's default, per image size; :mod:`ibmvs.model.coarse_start`); ``()`` is the paper's algorithm."""
+
+    fine_end: FineEndSpec = ()
+    """The network's last iterations on magnified images (``--fine-end 2:3``, or ``auto``, as
+    reconstruct's default, per image size; :mod:`ibmvs.model.coarse_start`); ``()``: none. With one,
+    each T of :attr:`iterations` is its own run (the magnified iterations are the last ones of each)."""
 
     seed_base: int = 900_000
     """Scene i of a kind has seed ``seed_base + {object: 0, room: 50000}[kind] + i``."""
@@ -151,8 +158,9 @@ class AccuracyConfig:
             raise InputError(f"--num-src: must be >= 1, got {self.num_src}")
         if not self.iterations or min(self.iterations) < 1:
             raise InputError(f"--iterations: must be positive, got {list(self.iterations)}")
-        if self.coarse_start != "auto":
-            check_coarse_start(self.coarse_start, min(self.iterations))
+        # "auto" resolves to what leaves full-size iterations; check what is given
+        check_coarse_start(() if self.coarse_start == "auto" else self.coarse_start, min(self.iterations),
+                           () if self.fine_end == "auto" else self.fine_end)
         if self.planes < 2 or self.window < 1 or self.window % 2 == 0:
             raise InputError(f"--planes >= 2 and an odd --window are required, got {self.planes}, {self.window}")
         if not 1.0 <= self.upscale <= 4.0:
@@ -234,18 +242,24 @@ def _sync(device: torch.device) -> None:
 
 
 def run_network(model: IBMVS, s: dict, iterations: tuple[int, ...], device: torch.device,
-                coarse_start: CoarseStart = ()) -> tuple[dict, float]:
-    """``({T: depth [H, W] numpy}, seconds)`` for every requested T, from one run of max(T)."""
+                coarse_start: CoarseStart = (), fine_end: FineEndSpec = ()) -> tuple[dict, float]:
+    """``({T: depth [H, W] numpy}, seconds)`` for every requested T, from one run of max(T) (with a
+    fine end one run per T; the seconds are then those of the run of max(T))."""
     T = max(iterations)
-    coarse_start = resolve_coarse_start(coarse_start, s["ref_image"].shape[-1], s["ref_image"].shape[-2], T)
+    W, H = s["ref_image"].shape[-1], s["ref_image"].shape[-2]
+    if resolve_fine_end(fine_end, W, H, T) and len(iterations) > 1:
+        runs = {it: run_network(model, s, (it,), device, coarse_start, fine_end) for it in iterations}
+        return {it: r[0][it] for it, r in runs.items()}, runs[T][1]
+    coarse_start = resolve_coarse_start(coarse_start, W, H, T)
+    fine_end = resolve_fine_end(fine_end, W, H, T)
     cams = ViewCameras(s["ref_K"][None], s["src_K"][None], s["rel_R"][None], s["rel_t"][None])
     _sync(device)
     t0 = time.perf_counter()
     out = estimate_depth(model, s["ref_image"][None], s["src_images"][None], cams, s["depth_min"].reshape(1),
-                         s["depth_max"].reshape(1), T, return_history=min(iterations) < T, coarse_start=coarse_start)
+                         s["depth_max"].reshape(1), T, return_history=min(iterations) < T, coarse_start=coarse_start,
+                         fine_end=fine_end)
     _sync(device)
     seconds = time.perf_counter() - t0
-    H, W = s["ref_image"].shape[-2:]
     depths, history = {}, {h.t: h for h in out.history}
     for it in iterations:
         d = out.depth[0, 0] if it == T else 1.0 / history[it].inv_depth[0, 0, :H, :W]
@@ -427,7 +441,7 @@ def run(cfg: AccuracyConfig, command: str = "") -> dict:
                      "input_size": list(s["ref_image"].shape[-1:-3:-1]), "num_src": int(s["src_images"].shape[0]),
                      "valid_share": float((gt > 0).mean()),
                      "depth_range": [float(s["depth_min"]), float(s["depth_max"])], "data_s": render_s, "methods": {}}
-            depths, net_s = run_network(model, s, cfg.iterations, device, cfg.coarse_start)
+            depths, net_s = run_network(model, s, cfg.iterations, device, cfg.coarse_start, cfg.fine_end)
             for it, d in depths.items():
                 entry["methods"][f"ibmvs T={it}"] = col.add(data, f"ibmvs T={it}", to_gt_grid(d, *gt.shape, cfg.back_map), gt, net_s)
             ps, ps_s = run_plane_sweep(s, cfg, device)
@@ -472,7 +486,11 @@ def run(cfg: AccuracyConfig, command: str = "") -> dict:
 @click.option("--coarse-start", default="none", show_default=True,
               help="FACTOR:ITERATIONS[,...]: the network's first iterations on downscaled images; auto: "
                    "reconstruct's default, by image size; none: the paper's algorithm.")
-def main(weights, device, scenes, max_minutes, quick, planes, kinds, no_motorcycle, tag, out_dir, upscale, back_map, coarse_start):
+@click.option("--fine-end", default="none", show_default=True,
+              help="FACTOR:ITERATIONS: the network's last iterations on images magnified FACTOR times; auto: "
+                   "reconstruct's default, by image size; none: no fine end.")
+def main(weights, device, scenes, max_minutes, quick, planes, kinds, no_motorcycle, tag, out_dir, upscale, back_map,
+         coarse_start, fine_end):
     """Accuracy of IB-MVS vs. a plane-sweep baseline on held-out synthetic scenes and the Middlebury motorcycle."""
     keep_freed_host_memory()  # as the ibmvs command (matters on the CPU)
     cfg = AccuracyConfig(weights=weights, device=device, max_minutes=max_minutes, quick=quick, tag=tag, out_dir=out_dir,
@@ -485,7 +503,7 @@ def main(weights, device, scenes, max_minutes, quick, planes, kinds, no_motorcyc
     if planes is not None:
         cfg.planes = planes
     try:
-        cfg.coarse_start = parse_coarse_start(coarse_start)
+        cfg.coarse_start, cfg.fine_end = parse_coarse_start(coarse_start), parse_fine_end(fine_end)
         report = run(cfg, command=" ".join(shlex.quote(a) for a in ["python", "benchmarks/accuracy.py"] + sys.argv[1:]))
     except IbmvsError as exc:
         click.echo(f"error: {exc}", err=True)

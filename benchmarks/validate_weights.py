@@ -2,7 +2,7 @@
 
     python benchmarks/validate_weights.py CKPT [CKPT ...] [--fusion mean|wnet] [--size WxH] [--trace]
         [--scenes N] [--first-seed S] [--device cpu|cuda] [--sharpen K] [--coarse-start ";2:3;2:4"]
-        [--dtype float32|bfloat16]
+        [--fine-end "none;2:3"] [--dtype float32|bfloat16]
 
 Seeds 500-502 per kind (``--first-seed S --scenes N``: S .. S+N-1) lie in the validation range (0-999)
 that training never uses. Each scene has 5 views at 128x96 (``--size``); view 0 is the reference, views 1-4 the sources
@@ -15,7 +15,8 @@ masks ``B`` (``K = inf``: hard decisions, ``B > 0.5``); the W-Net still sees the
 ``--coarse-start`` takes schedules separated by ``;`` (:mod:`ibmvs.model.coarse_start`, ``""`` = the
 paper's algorithm) and prints one line per checkpoint and schedule, with the schedule in it (``"none"``
 for the paper's; ``""`` in the records made before 2026-12-25); its
-trace holds the full-size iterations only. ``--dtype bfloat16`` runs the network under bfloat16
+trace holds the full-size iterations only. ``--fine-end`` takes fine ends separated by ``;`` alike and runs each
+with each schedule. ``--dtype bfloat16`` runs the network under bfloat16
 autocast, as ``ibmvs reconstruct`` does on CUDA by default (float32, the default here, is what every
 record of this script before 2026-12-25 used). All scenes are rendered on the CPU before the first network
 loads. On the 16-core GPU machine two of these runs side by side had not loaded a network after 450 s (GPU memory
@@ -39,8 +40,8 @@ from ibmvs.eval.depth import depth_metrics
 from ibmvs.geometry import relative_pose
 from ibmvs.errors import InputError
 from ibmvs.model import ViewCameras, autocast, estimate_depth, load_model
-from ibmvs.model.coarse_start import (Schedule, check_coarse_start, format_coarse_start, parse_coarse_start,
-                                      resolve_coarse_start)
+from ibmvs.model.coarse_start import (FineEnd, Schedule, check_coarse_start, format_coarse_start, format_fine_end,
+                                      parse_coarse_start, parse_fine_end, resolve_coarse_start, resolve_fine_end)
 
 #: T of every validation run.
 ITERATIONS = 8
@@ -61,9 +62,12 @@ FIRST_SEED = 500
 @click.option("--coarse-start", "coarse_starts", default=None,
               help="Schedules FACTOR:N[,...] separated by ';', each run ('' or none = the paper's algorithm, "
                    "auto = reconstruct's default for --size).")
+@click.option("--fine-end", "fine_ends", default=None,
+              help="Fine ends FACTOR:N separated by ';', each run with each schedule ('' or none = none, "
+                   "auto = reconstruct's default for --size).")
 @click.option("--dtype", type=click.Choice(["float32", "bfloat16"]), default="float32", show_default=True,
               help="bfloat16: the network under autocast, as reconstruct on CUDA.")
-def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen, coarse_starts, dtype):
+def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen, coarse_starts, fine_ends, dtype):
     if first_seed + scenes > 1000:
         raise click.UsageError(f"--first-seed {first_seed} --scenes {scenes} leaves the validation seeds 0-999")
     if device.startswith("cuda") and not torch.cuda.is_available():
@@ -74,8 +78,10 @@ def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen, 
     try:
         schedules = [resolve_coarse_start(parse_coarse_start(text), width, height, ITERATIONS)
                      for text in (coarse_starts or "").split(";")]
+        ends = [resolve_fine_end(parse_fine_end(text), width, height, ITERATIONS) for text in (fine_ends or "").split(";")]
         for schedule in schedules:
-            check_coarse_start(schedule, ITERATIONS)
+            for end in ends:
+                check_coarse_start(schedule, ITERATIONS, end)
     except InputError as e:
         raise click.UsageError(str(e))
     if sharpen is not None:
@@ -92,18 +98,20 @@ def main(checkpoints, fusion, size, trace, scenes, first_seed, device, sharpen, 
         model = load_model(checkpoint, device)
         if fusion != "checkpoint":
             model.cfg.fusion = fusion
-        for schedule in schedules:
+        for schedule, end in ((schedule, end) for schedule in schedules for end in ends):
             result = {"checkpoint": checkpoint}
             if coarse_starts is not None:
                 result["coarse_start"] = format_coarse_start(schedule)
+            if fine_ends is not None:
+                result["fine_end"] = format_fine_end(end)
             for kind, kind_scenes in rendered.items():
                 with autocast(torch.device(device), dtype):
-                    result[kind] = evaluate(model, kind_scenes, trace, device, schedule)
+                    result[kind] = evaluate(model, kind_scenes, trace, device, schedule, end)
             result["setting"] = setting
             click.echo(json.dumps(result))
 
 
-def evaluate(model, scenes, trace: bool, device, coarse_start: Schedule = ()) -> dict:
+def evaluate(model, scenes, trace: bool, device, coarse_start: Schedule = (), fine_end: FineEnd = ()) -> dict:
     """Pixel-pooled depth metrics (and, with ``trace``, the pooled decision trace) of ``model`` on ``scenes``,
     with each scene's share under 1 %."""
     preds, gts, traces = [], [], []
@@ -113,7 +121,7 @@ def evaluate(model, scenes, trace: bool, device, coarse_start: Schedule = ()) ->
         d_min, d_max = sc.depth_ranges[0]
         out = estimate_depth(model, sc.images[:1].to(device), sc.images[1:][None].to(device), cams,
                              d_min[None].to(device), d_max[None].to(device), ITERATIONS, return_history=trace,
-                             coarse_start=coarse_start)
+                             coarse_start=coarse_start, fine_end=fine_end)
         if trace:
             traces.append(decision_trace(out.history, sc.depths[0].to(device), float(d_min), float(d_max),
                                          model.cfg.fusion))

@@ -9,7 +9,7 @@ from __future__ import annotations
 import click
 
 from ibmvs.bench import BenchConfig, format_report, parse_resolution, run_bench
-from ibmvs.model.coarse_start import parse_coarse_start
+from ibmvs.model.coarse_start import parse_coarse_start, parse_fine_end
 from ibmvs.io import strict_json
 
 
@@ -20,6 +20,8 @@ from ibmvs.io import strict_json
 @click.option("--coarse-start", default="auto", show_default=True, metavar="auto|none|FACTOR:N[,...]",
               help="The first N iterations on images downscaled FACTOR times, as reconstruct --coarse-start "
                    "(none: the paper's algorithm).")
+@click.option("--fine-end", default="auto", show_default=True, metavar="auto|none|FACTOR:N",
+              help="The last N iterations on images magnified FACTOR times, as reconstruct --fine-end (auto: 2:3 where the coarse start is 2:2; none: all at full size).")
 @click.option("--dtype", type=click.Choice(["auto", "float32", "bfloat16"]), default="auto", show_default=True,
               help="Compute precision (bfloat16 = autocast; auto = bfloat16 on CUDA, float32 on the CPU).")
 @click.option("--backend", type=click.Choice(["auto", "torch", "ext"]), default="auto", show_default=True,
@@ -46,12 +48,12 @@ from ibmvs.io import strict_json
 @click.option("--kernels", "top_kernels", type=click.IntRange(min=0), default=0, show_default=True,
               help="With --profile: list this many kernels with the most device time (CPU: operators by CPU time).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of the table.")
-def command(resolution, sources, iters, coarse_start, dtype, backend, device, warmup, repeats, views, scene_kind, seed, weights,
+def command(resolution, sources, iters, coarse_start, fine_end, dtype, backend, device, warmup, repeats, views, scene_kind, seed, weights,
             cudnn_benchmark, channels_last, source_chunk, cuda_graphs, compile_nets, profile, top_kernels, as_json):
     """Benchmark the depth estimation on a synthetic scene."""
     cfg = BenchConfig(
         resolution=parse_resolution(resolution), sources=sources, iters=iters,
-        coarse_start=parse_coarse_start(coarse_start), dtype=dtype, backend=backend,
+        coarse_start=parse_coarse_start(coarse_start), fine_end=parse_fine_end(fine_end), dtype=dtype, backend=backend,
         device=device, warmup=warmup, repeats=repeats, views=views, seed=seed, weights=weights,
         scene_kind=scene_kind, cudnn_benchmark=cudnn_benchmark, channels_last=channels_last, source_chunk=source_chunk,
         cuda_graphs=cuda_graphs, compile=compile_nets, profile=profile, top_kernels=top_kernels,

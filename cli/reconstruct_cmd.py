@@ -6,7 +6,7 @@ from pathlib import Path
 import click
 
 from ibmvs.fusion import PAPER_PRESETS
-from ibmvs.model.coarse_start import parse_coarse_start
+from ibmvs.model.coarse_start import parse_coarse_start, parse_fine_end
 from ibmvs.reconstruct import DEFAULT_MAX_SIZE, ReconstructConfig, reconstruct
 from ibmvs.view_selection import parse_depth_range
 
@@ -25,6 +25,9 @@ from ibmvs.view_selection import parse_depth_range
 @click.option("--coarse-start", default="auto", show_default=True, metavar="auto|none|FACTOR:N[,...]",
               help="Run the first N iterations on images downscaled FACTOR times (e.g. 2:3; ours, not the paper's); "
                    "auto: by the depth-map size; none: the paper's algorithm.")
+@click.option("--fine-end", default="auto", show_default=True, metavar="auto|none|FACTOR:N",
+              help="Run the last N iterations on images magnified FACTOR times (e.g. 2:3; ours, not the paper's); "
+                   "auto: 2:3 where the coarse start is 2:2 (longest side 640-1024), else none; none: all at full size.")
 @click.option("--depth-range", type=str, default=None, help="MIN,MAX depth for every view (default: from the sparse points).")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda or cuda:N.")
 @click.option("--dtype", type=click.Choice(["auto", "float32", "bfloat16"]), default="auto", show_default=True,
@@ -44,12 +47,12 @@ from ibmvs.view_selection import parse_depth_range
 @click.option("--resume", is_flag=True, help="Reuse finished per-view results from the workspace.")
 @click.option("--no-previews", is_flag=True, help="Skip the PNG previews.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
-def command(images, sparse, out, workspace, max_size, num_src, iters, coarse_start, depth_range, device, dtype, compile_nets, weights,
+def command(images, sparse, out, workspace, max_size, num_src, iters, coarse_start, fine_end, depth_range, device, dtype, compile_nets, weights,
             backend, preset, min_views, reproj_error, depth_error, min_confidence, resume, no_previews, as_json):
     """Estimate a depth map per view with IB-MVS and fuse them into a point cloud."""
     cfg = ReconstructConfig(
         images=images, sparse=sparse, out=out, workspace=workspace, max_size=max_size, num_src=num_src, iters=iters,
-        coarse_start=parse_coarse_start(coarse_start),
+        coarse_start=parse_coarse_start(coarse_start), fine_end=parse_fine_end(fine_end),
         depth_range=parse_depth_range(depth_range) if depth_range else None, device=device, dtype=dtype,
         compile=compile_nets, weights=weights, backend=backend, preset=preset, min_consistent_views=min_views, reproj_error=reproj_error,
         rel_depth_error=depth_error, min_confidence=min_confidence, resume=resume, previews=not no_previews,

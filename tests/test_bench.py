@@ -189,7 +189,7 @@ def test_config_validation_and_schedule():
         with pytest.raises(InputError):
             parse_resolution(bad)
     for kw in (dict(views=4), dict(repeats=0), dict(dtype="float16"), dict(resolution=(8, 64)), dict(backend="cuda"),
-               dict(iters=3, coarse_start=((2, 3),))):
+               dict(iters=3, coarse_start=((2, 3),)), dict(iters=3, coarse_start=((2, 1),), fine_end=(2, 2))):
         with pytest.raises(InputError):
             BenchConfig(**kw).validate()
     warm, timed, prof = _view_schedule(BenchConfig(views=10, repeats=5, warmup=2))

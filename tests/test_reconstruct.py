@@ -341,12 +341,13 @@ def test_cuda_reconstruct_matches_cpu(tiny_scene, random_weights, tmp_path):
         assert np.isfinite(d).all() and (d > 0).mean() > 0.5
 
 
-@pytest.mark.parametrize("chunk_pixels,coarse_start", [(None, ()), (160 * 128, ()), (None, ((2, 2),)),
-                                                       (None, ((4, 1), (2, 1)))],
-                         ids=["all_sources", "one_source_per_batch", "coarse_2x2", "coarse_4x1_2x1"])
-def test_memory_estimate_bounds_the_traced_peak(chunk_pixels, coarse_start, monkeypatch):
+@pytest.mark.parametrize("chunk_pixels,coarse_start,fine_end", [(None, (), ()), (160 * 128, (), ()), (None, ((2, 2),), ()),
+                                                                (None, ((4, 1), (2, 1)), ()), (None, ((2, 2),), (2, 1))],
+                         ids=["all_sources", "one_source_per_batch", "coarse_2x2", "coarse_4x1_2x1", "coarse_2x2_fine_2x1"])
+def test_memory_estimate_bounds_the_traced_peak(chunk_pixels, coarse_start, fine_end, monkeypatch):
     """estimate_view_bytes is an upper bound of one view's traced tensor peak, and a tight one, also
-    with a coarse start (whose downscaled features the cache keeps too)."""
+    with a coarse start (whose downscaled features the cache keeps too) and a fine end (its magnified
+    features, and its pass the largest)."""
     import ibmvs.model.inference as inference
     from ibmvs.geometry import intrinsic_matrix
     from ibmvs.memtrace import trace_peak
@@ -361,12 +362,12 @@ def test_memory_estimate_bounds_the_traced_peak(chunk_pixels, coarse_start, monk
              for i in range(S + 1)]
     torch.manual_seed(0)
     est = DepthEstimator(IBMVS().eval(), views, torch.device("cpu"), "float32", cache_size=S + 1,
-                         coarse_start=coarse_start)
+                         coarse_start=coarse_start, fine_end=fine_end)
     est.images = {i: torch.rand(3, H, W) for i in range(S + 1)}  # in memory: no image files
     _, trace = trace_peak(est.estimate, 0, list(range(1, S + 1)), (1.0, 10.0), 4)
     assert trace.peak_region.startswith("ibmvs.")
     Hp, Wp = est.padded  # 192x128 with a factor of 4 (the grid is padded to 16 x 4), as _fit_memory pads
-    need = estimate_view_bytes(Wp, Hp, S, "float32", S + 1, coarse_start)
+    need = estimate_view_bytes(Wp, Hp, S, "float32", S + 1, coarse_start, fine_end)
     assert trace.peak_bytes <= need <= 1.3 * trace.peak_bytes, (need, trace.peak_bytes)
 
 
@@ -392,8 +393,9 @@ def test_memory_estimate_lowers_the_resolution_or_stops(tiny_scene, random_weigh
 
 
 # --------------------------------------------------------------------------- coarse start
-def test_depth_stage_coarse_start_is_estimate_depths():
-    """DepthEstimator with --coarse-start (full-size features from its cache) gives what
+@pytest.mark.parametrize("fine_end", [(), (2, 1)], ids=["coarse_start", "and_fine_end"])
+def test_depth_stage_coarse_start_is_estimate_depths(fine_end):
+    """DepthEstimator with --coarse-start (and --fine-end; features from its cache) gives what
     estimate_depth with the same schedule gives on the same images and cameras."""
     from ibmvs.geometry import intrinsic_matrix, relative_pose
     from ibmvs.model import ViewCameras, estimate_depth
@@ -406,7 +408,8 @@ def test_depth_stage_coarse_start_is_estimate_depths():
              for i in range(S + 1)]
     torch.manual_seed(0)
     model = IBMVS(ModelConfig(features=(8, 4, 2))).eval()
-    est = DepthEstimator(model, views, torch.device("cpu"), "float32", cache_size=S + 1, coarse_start=schedule)
+    est = DepthEstimator(model, views, torch.device("cpu"), "float32", cache_size=S + 1, coarse_start=schedule,
+                         fine_end=fine_end)
     est.images = {i: torch.rand(3, H, W) for i in range(S + 1)}
     depth, conf = est.estimate(0, [1, 2], (1.0, 10.0), T)
     R, t = relative_pose(torch.eye(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64),
@@ -415,7 +418,7 @@ def test_depth_stage_coarse_start_is_estimate_depths():
     Kt = torch.tensor(K, dtype=torch.float32)
     cams = ViewCameras(Kt[None], Kt.expand(1, S, 3, 3), R[None].float(), t[None].float())
     ref = estimate_depth(model, est.images[0][None], torch.stack([est.images[1], est.images[2]])[None], cams,
-                         torch.tensor([1.0]), torch.tensor([10.0]), T, coarse_start=schedule)
+                         torch.tensor([1.0]), torch.tensor([10.0]), T, coarse_start=schedule, fine_end=fine_end)
     np.testing.assert_allclose(depth, ref.depth[0, 0].numpy(), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(conf, ref.confidence[0, 0].numpy(), rtol=1e-5, atol=1e-6)
 
@@ -450,22 +453,34 @@ def test_depth_stage_encodes_each_image_once_per_size(monkeypatch):
     np.testing.assert_array_equal(first[0], again[0])
 
 
-def test_reconstruct_with_coarse_start(tiny_scene, random_weights, tmp_path):
+@pytest.mark.parametrize("option,value,key,stored,logged,resume_extra,resume_logged", [
+    ("--coarse-start", "2:2", "coarse_start", [[2, 2]], "coarse start: 2:2; fine end: none (auto, by the depth-map size",
+     (), "coarse start: none (auto, by the depth-map size"),  # the default, at 96 pixels: the paper's
+    ("--fine-end", "2:1", "fine_end", [2, 1], "; fine end: 2:1\n", ("--fine-end", "none"), "; fine end: none\n"),
+], ids=["coarse_start", "fine_end"])
+def test_reconstruct_with_coarse_start_or_fine_end(tiny_scene, random_weights, tmp_path, option, value, key, stored,
+                                                   logged, resume_extra, resume_logged):
     out = tmp_path / "cloud.ply"
-    code, log = run_cli(reconstruct_args(tiny_scene, out, random_weights, "--coarse-start", "2:2", "--min-views", "1"))
+    code, log = run_cli(reconstruct_args(tiny_scene, out, random_weights, option, value, "--min-views", "1"))
     assert code == 0, log
-    assert "coarse start: 2:2\n" in log
+    assert logged in log
     config = json.loads((tmp_path / "cloud_workspace" / "ibmvs_config.json").read_text())
-    assert config["coarse_start"] == [[2, 2]] and config["config"]["coarse_start"] == [[2, 2]]
+    assert config[key] == stored and config["config"][key] == stored
     depth_maps = sorted((tmp_path / "cloud_workspace" / "stereo" / "depth_maps").glob("*.photometric.bin"))
-    coarse = {p.name: read_dense_map(p) for p in depth_maps}
-    # --resume without --coarse-start recomputes every view (the settings differ), and differently
-    code, log = run_cli(reconstruct_args(tiny_scene, out, random_weights, "--min-views", "1", "--resume"))
+    changed = {p.name: read_dense_map(p) for p in depth_maps}
+    # --resume without the option recomputes every view (the settings differ), and differently
+    code, log = run_cli(reconstruct_args(tiny_scene, out, random_weights, "--min-views", "1", "--resume", *resume_extra))
     assert code == 0, log
-    assert "coarse start: none (auto, by the depth-map size" in log  # the default, at 96 pixels: the paper's
+    assert resume_logged in log
     plain = {p.name: read_dense_map(p) for p in depth_maps}
-    assert len(coarse) == 5 and all(not np.array_equal(coarse[n], plain[n]) for n in coarse)
-    assert all(coarse[n].shape == plain[n].shape and (coarse[n] > 0).all() for n in coarse)
+    assert len(changed) == 5 and all(not np.array_equal(changed[n], plain[n]) for n in changed)
+    assert all(changed[n].shape == plain[n].shape and (changed[n] > 0).all() for n in changed)
+
+
+def test_bad_fine_end_is_one_line_error(tiny_scene, random_weights, tmp_path):
+    code, log = run_cli(reconstruct_args(tiny_scene, tmp_path / "bad" / "cloud.ply", random_weights, "--fine-end", "5:1"))
+    assert code == 2 and log.strip().splitlines() == ["error: --fine-end: '5:1': the factor must be 2, 3 or 4 and the iterations at least 1"]
+    assert not (tmp_path / "bad").exists()
 
 
 def test_depth_stage_resolves_auto_coarse_start_by_the_largest_view():

@@ -83,3 +83,25 @@ def test_coarse_start_schedules_each_print_a_line():
     assert len(lines[0]["room"]["under_1_per_scene"]) == 1
     bad = CliRunner().invoke(script.main, [*args, "--coarse-start", "2:8"])
     assert bad.exit_code == 2 and "at least one of the 8 iterations" in bad.output
+
+
+def test_fine_ends_run_with_each_schedule():
+    """--coarse-start ';2:1' --fine-end 'none;2:2': four lines, in that order; those without a fine end are
+    the lines without the option, the fine end changes the result; a fine end that leaves no full-size
+    iteration is refused."""
+    from click.testing import CliRunner
+
+    from ibmvs.model.checkpoint import DEFAULT_WEIGHTS
+
+    script = load_benchmark("validate_weights")
+    args = [str(DEFAULT_WEIGHTS), "--fusion", "wnet", "--size", "64x64", "--scenes", "1", "--first-seed", "7"]
+    coarse = CliRunner().invoke(script.main, [*args, "--coarse-start", ";2:1"])
+    both = CliRunner().invoke(script.main, [*args, "--coarse-start", ";2:1", "--fine-end", "none;2:2"])
+    assert coarse.exit_code == 0 and both.exit_code == 0, (coarse.output, both.output)
+    lines = [json.loads(line) for line in both.output.splitlines()]
+    assert [(r["coarse_start"], r.pop("fine_end")) for r in lines] == [("none", "none"), ("none", "2:2"),
+                                                                       ("2:1", "none"), ("2:1", "2:2")]
+    assert [lines[0], lines[2]] == [json.loads(line) for line in coarse.output.splitlines()]
+    assert lines[1]["object"]["under_1"] != lines[0]["object"]["under_1"]
+    bad = CliRunner().invoke(script.main, [*args, "--coarse-start", "2:2", "--fine-end", "2:6"])
+    assert bad.exit_code == 2 and "--coarse-start and --fine-end must leave at least one of the 8" in bad.output

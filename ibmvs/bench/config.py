@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 from ibmvs import ops
 from ibmvs.errors import InputError
-from ibmvs.model.coarse_start import CoarseStart, check_coarse_start, resolve_coarse_start
+from ibmvs.model.coarse_start import CoarseStart, FineEndSpec, check_coarse_start, resolve_coarse_start, resolve_fine_end
 
 DTYPES = ("auto", "float32", "bfloat16")
 SCENE_KINDS = ("room", "object")
@@ -29,6 +29,10 @@ class BenchConfig:
     """The first iterations on downscaled images (``--coarse-start 2:3``, :mod:`ibmvs.model.coarse_start`),
     as ``ibmvs reconstruct --coarse-start`` (same default, ``auto``: by the resolution, replaced by the
     schedule in :meth:`validate`); ``()`` is the paper's algorithm."""
+
+    fine_end: FineEndSpec = "auto"
+    """The last iterations on magnified images (``--fine-end 2:3``), as ``ibmvs reconstruct --fine-end``
+    (same default, ``auto``: by the resolution, replaced by the fine end in :meth:`validate`); ``()``: none."""
 
     dtype: str = "auto"
     """``float32``, ``bfloat16`` (autocast) or ``auto`` (:func:`ibmvs.model.default_dtype`: bfloat16 on
@@ -98,7 +102,8 @@ class BenchConfig:
         if self.iters < 1:
             raise InputError(f"--iters must be >= 1, got {self.iters}")
         self.coarse_start = resolve_coarse_start(self.coarse_start, W, H, self.iters)
-        check_coarse_start(self.coarse_start, self.iters)
+        self.fine_end = resolve_fine_end(self.fine_end, W, H, self.iters)
+        check_coarse_start(self.coarse_start, self.iters, self.fine_end)
         if self.dtype not in DTYPES:
             raise InputError(f"--dtype must be auto, float32 or bfloat16, got {self.dtype!r}")
         if self.backend not in ops.BACKENDS:

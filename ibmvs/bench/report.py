@@ -4,7 +4,7 @@ from __future__ import annotations
 import math
 
 from ibmvs.bench.profiling import STAGES
-from ibmvs.model.coarse_start import format_coarse_start
+from ibmvs.model.coarse_start import format_coarse_start, format_fine_end
 
 
 def _fmt(x, spec=".1f", unit="") -> str:
@@ -24,6 +24,7 @@ def format_report(report: dict) -> str:
     lines += [
         f"ibmvs bench  {c['resolution'][0]}x{c['resolution'][1]}  S={c['sources']}  T={c['iters']}"
         + (f" coarse-start={format_coarse_start(c['coarse_start'])}" if c.get("coarse_start") else "")
+        + (f" fine-end={format_fine_end(c['fine_end'])}" if c.get("fine_end") else "")
         + f"  {report['dtype']}  "
         f"backend={report['backend']}  device={d['device']} ({d.get('name', '')})",
         f"scene        {report['scene']['kind']}, {report['scene']['views']} views, seed {report['scene']['seed']}, "

@@ -25,7 +25,7 @@ from ibmvs.geometry import relative_pose
 from ibmvs.model import (IBMVS, ViewCameras, auto_image_chunk, auto_source_chunk, autocast, default_dtype, estimate_depth,
                          use_channels_last, use_compile)
 from ibmvs.model.compile import compile_networks
-from ibmvs.model.coarse_start import format_coarse_start
+from ibmvs.model.coarse_start import format_coarse_start, format_fine_end
 
 
 def resolve_defaults(cfg: BenchConfig, device: torch.device) -> BenchConfig:
@@ -143,7 +143,8 @@ class _ViewRunner:
 
     def estimate(self, args: tuple):
         with autocast(self.device, self.cfg.dtype):
-            return estimate_depth(self.model, *args, iterations=self.cfg.iters, coarse_start=self.cfg.coarse_start)
+            return estimate_depth(self.model, *args, iterations=self.cfg.iters, coarse_start=self.cfg.coarse_start,
+                                  fine_end=self.cfg.fine_end)
 
     def timed(self, r: int) -> dict:
         """Time, peak memory (CUDA) and depth map ``[H, W]`` of reference ``r``."""
@@ -224,7 +225,7 @@ def run_bench_detailed(cfg: BenchConfig, scene: BenchScene | None = None, model:
     with ctx, _settings(cfg, model, device, warnings):
         backend = ops.resolved_backend(cfg.backend)
         log(f"bench: {cfg.resolution[0]}x{cfg.resolution[1]}, S={cfg.sources}, T={cfg.iters}"
-            + f", coarse start {format_coarse_start(cfg.coarse_start)}, {cfg.dtype}, "
+            + f", coarse start {format_coarse_start(cfg.coarse_start)}, fine end {format_fine_end(cfg.fine_end)}, {cfg.dtype}, "
             f"backend {backend}, device {device}; {len(warm)} warm-up + {len(timed)} timed views")
         for r in warm:
             runner.estimate(runner.inputs(r))

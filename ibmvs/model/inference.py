@@ -6,7 +6,7 @@ import contextlib
 import torch
 import torch.nn.functional as F
 
-from ibmvs.model.coarse_start import Schedule, coarse_start_infer, schedule_multiple
+from ibmvs.model.coarse_start import FineEnd, Schedule, coarse_start_infer, schedule_multiple
 from ibmvs.model.network import IBMVS, DepthOutput, Features, ViewCameras
 
 
@@ -77,7 +77,7 @@ def use_compile(device: torch.device) -> bool:
 @torch.inference_mode()
 def estimate_depth(model: IBMVS, ref_image: torch.Tensor, src_images: torch.Tensor, cams: ViewCameras,
                    depth_min: torch.Tensor, depth_max: torch.Tensor, iterations: int | None = None,
-                   return_history: bool = False, coarse_start: Schedule = ()) -> DepthOutput:
+                   return_history: bool = False, coarse_start: Schedule = (), fine_end: FineEnd = ()) -> DepthOutput:
     """Depth of references of any size.
 
     Args:
@@ -87,6 +87,7 @@ def estimate_depth(model: IBMVS, ref_image: torch.Tensor, src_images: torch.Tens
         depth_min, depth_max: ``[B]``.
         coarse_start: the first iterations on downscaled images (:mod:`ibmvs.model.coarse_start`);
             ``()``, the default, is the paper's algorithm.
+        fine_end: the last iterations on magnified images (:mod:`ibmvs.model.coarse_start`); ``()``: none.
     Returns:
         :class:`DepthOutput` cropped back to ``[B, 1, H, W]`` (history tensors stay padded).
     """
@@ -96,8 +97,9 @@ def estimate_depth(model: IBMVS, ref_image: torch.Tensor, src_images: torch.Tens
     Wp = -(-max(W, src_images.shape[-1]) // stride) * stride
     ref = pad_to_multiple(ref_image, stride, (Hp, Wp))
     src = pad_to_multiple(src_images, stride, (Hp, Wp))
-    if coarse_start:
-        out = coarse_start_infer(model, ref, src, cams, depth_min, depth_max, iterations, coarse_start, return_history)
+    if coarse_start or fine_end:
+        out = coarse_start_infer(model, ref, src, cams, depth_min, depth_max, iterations, coarse_start, return_history,
+                                 fine_end)
     else:
         out = model(ref, src, cams, depth_min, depth_max, iterations, return_history)
     out.depth = out.depth[..., :H, :W]

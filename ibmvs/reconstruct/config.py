@@ -5,7 +5,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ibmvs.errors import InputError
-from ibmvs.model.coarse_start import CoarseStart, check_coarse_start
+from ibmvs.model.coarse_start import CoarseStart, FineEndSpec, check_coarse_start
 
 #: Default longest image side when ``max_size`` is not given, per device type. Chosen so that a
 #: run completes in reasonable time: on a 2-core CPU a 640-pixel view takes tens of seconds, on a
@@ -35,6 +35,10 @@ class ReconstructConfig:
     """The first iterations on downscaled images (:mod:`ibmvs.model.coarse_start`, ``--coarse-start 2:3``:
     three at half size); ``"auto"``, the default: by the depth-map size
     (:func:`ibmvs.model.coarse_start.auto_coarse_start`); ``()`` is the paper's algorithm."""
+    fine_end: FineEndSpec = "auto"
+    """The last iterations on magnified images (:mod:`ibmvs.model.coarse_start`, ``--fine-end 2:3``:
+    three at twice the size); ``"auto"``, the default: by the depth-map size
+    (:func:`ibmvs.model.coarse_start.auto_fine_end`); ``()``: none."""
     depth_range: tuple[float, float] | None = None
     """Override of every view's depth range (MIN, MAX); default from the sparse points."""
     device: str = "auto"
@@ -75,8 +79,9 @@ class ReconstructConfig:
             raise InputError(f"--num-src must be >= 1, got {self.num_src}")
         if self.iters < 1:
             raise InputError(f"--iters must be >= 1, got {self.iters}")
-        if self.coarse_start != "auto":
-            check_coarse_start(self.coarse_start, self.iters)
+        # "auto" resolves to what leaves full-size iterations; check what is given
+        check_coarse_start(() if self.coarse_start == "auto" else self.coarse_start, self.iters,
+                           () if self.fine_end == "auto" else self.fine_end)
         if self.max_size is not None and self.max_size < 32:
             raise InputError(f"--max-size must be >= 32 pixels, got {self.max_size}")
         if self.dtype not in ("auto", "float32", "bfloat16"):

@@ -5,12 +5,11 @@ from collections import OrderedDict
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from ibmvs.geometry import relative_pose
 from ibmvs.model import IBMVS, Features, ViewCameras, auto_source_chunk, autocast, pad_to_multiple, use_channels_last
-from ibmvs.model.coarse_start import (CoarseStart, Schedule, coarse_start_passes, resolve_coarse_start,
-                                      schedule_multiple)
+from ibmvs.model.coarse_start import (CoarseStart, FineEnd, FineEndSpec, Schedule, coarse_start_passes, pass_scales,
+                                      resize_images, resolve_coarse_start, resolve_fine_end, schedule_multiple)
 from ibmvs.reconstruct.views import WorkView
 
 #: Peak bytes per (padded) pixel and source view of one view's inference (for the sources that
@@ -25,20 +24,22 @@ BYTES_PER_PIXEL_REF = {"float32": 430, "bfloat16": 220}
 
 
 def estimate_view_bytes(width: int, height: int, num_src: int, dtype: str, cached_images: int,
-                        coarse_start: Schedule = ()) -> int:
+                        coarse_start: Schedule = (), fine_end: FineEnd = ()) -> int:
     """Rough peak memory of one view's depth estimation at ``width x height`` (padded).
 
     The activations scale with the sources that run at once (:func:`auto_source_chunk`, as
     :meth:`DepthEstimator.estimate` sets it, for every pass), the cached features with the images;
     with a coarse start (a resolved schedule) each image also keeps the features of its downscaled
-    copies, ``1 / factor^2`` of the full ones each. The coarse passes' activations are smaller than
-    the full pass's, which runs last.
+    copies, ``1 / factor^2`` of the full ones each, and with a fine end those of its magnified copy,
+    ``factor^2`` of them. The largest pass's activations count: the full-size one, or a fine end's.
     """
     px = width * height
-    sizes = 1 + sum(1 / factor**2 for factor, _ in coarse_start)
-    feature_bytes = px * (8 + 16 / 4 + 32 / 16) * (4 if dtype == "float32" else 2) * sizes
-    at_once = auto_source_chunk(height, width, num_src)
-    return int(px * (at_once * BYTES_PER_PIXEL_SOURCE[dtype] + BYTES_PER_PIXEL_REF[dtype]) + cached_images * feature_bytes)
+    scales = [*(1 / factor for factor, _ in coarse_start), 1, *fine_end[:1]]
+    feature_bytes = px * (8 + 16 / 4 + 32 / 16) * (4 if dtype == "float32" else 2) * sum(x * x for x in scales)
+    big = max(scales)
+    h, w = round(height * big), round(width * big)
+    at_once = auto_source_chunk(h, w, num_src)
+    return int(w * h * (at_once * BYTES_PER_PIXEL_SOURCE[dtype] + BYTES_PER_PIXEL_REF[dtype]) + cached_images * feature_bytes)
 
 
 def view_grid(sizes: list[tuple[int, int]], coarse_start: CoarseStart, iterations: int,
@@ -72,16 +73,17 @@ class DepthEstimator:
     coarse start also those of its downscaled copies, from the same copy of the image on the device."""
 
     def __init__(self, model: IBMVS, views: list[WorkView], device: torch.device, dtype: str, cache_size: int,
-                 coarse_start: CoarseStart = (), iters: int | None = None):
+                 coarse_start: CoarseStart = (), iters: int | None = None, fine_end: FineEndSpec = ()):
         self.model, self.views, self.device = model, views, device
-        # the first iterations on downscaled images; "auto": by the largest view and `iters` (default: the model's T)
-        self.coarse_start, self.padded = view_grid([v.size for v in views], coarse_start,
-                                                   iters or model.cfg.iterations, model.cfg.stride)
-        self.factors = (*(f for f, _ in self.coarse_start), 1)  # the sizes each image is encoded at
+        T = iters or model.cfg.iterations
+        # the first iterations on downscaled images, the last on magnified ones; "auto": by the largest view and T
+        self.coarse_start, self.padded = view_grid([v.size for v in views], coarse_start, T, model.cfg.stride)
+        self.fine_end = resolve_fine_end(fine_end, max(v.size[0] for v in views), max(v.size[1] for v in views), T)
+        self.scales = tuple(scale for scale, _ in pass_scales(self.coarse_start, self.fine_end, T))  # encoded at
         self.dtype = dtype
         self.memory_format = torch.channels_last if use_channels_last(device) else torch.contiguous_format
         model.to(memory_format=self.memory_format)
-        self.cache: OrderedDict[int, dict[int, Features]] = OrderedDict()  # image -> {factor: features}
+        self.cache: OrderedDict[int, dict[float, Features]] = OrderedDict()  # image -> {scale: features}
         self.cache_size = max(cache_size, 1)
         self.images: dict[int, torch.Tensor] = {}
 
@@ -96,15 +98,15 @@ class DepthEstimator:
         img = pad_to_multiple(self.image(i)[None], self.model.cfg.stride, self.padded).to(self.device)
         return img.contiguous(memory_format=self.memory_format)
 
-    def features(self, i: int) -> dict[int, Features]:
-        """FPN features of view ``i``'s padded image at each of :attr:`factors` (1: full size, else
-        area-averaged that many times), cached."""
+    def features(self, i: int) -> dict[float, Features]:
+        """FPN features of view ``i``'s padded image at each of :attr:`scales` (1: full size, else
+        :func:`ibmvs.model.coarse_start.resize_images`), cached."""
         if i in self.cache:
             self.cache.move_to_end(i)
             return self.cache[i]
         image = self.padded_image(i)
         with torch.inference_mode(), autocast(self.device, self.dtype):
-            feats = {f: self.model.encode(image if f == 1 else F.avg_pool2d(image, f)) for f in self.factors}
+            feats = {scale: self.model.encode(resize_images(image, scale)) for scale in self.scales}
         self.cache[i] = feats
         while len(self.cache) > self.cache_size:
             self.cache.popitem(last=False)
@@ -126,13 +128,13 @@ class DepthEstimator:
         self.model.source_chunk = auto_source_chunk(*self.padded, len(sources))
         d_min, d_max = torch.tensor([depth_range[0]], device=dev), torch.tensor([depth_range[1]], device=dev)
 
-        def view_features(factor: int = 1) -> tuple[Features, Features]:  # (reference, sources), cached
-            return self.features(ref)[factor], Features.cat([self.features(s)[factor] for s in sources])
+        def view_features(scale: float = 1.0) -> tuple[Features, Features]:  # (reference, sources), cached
+            return self.features(ref)[scale], Features.cat([self.features(s)[scale] for s in sources])
 
         with autocast(self.device, self.dtype):
-            if self.coarse_start:
+            if self.coarse_start or self.fine_end:
                 out = coarse_start_passes(self.model, view_features, self.padded, cams, d_min, d_max, iters,
-                                          self.coarse_start)
+                                          self.coarse_start, fine_end=self.fine_end)
             else:
                 out = self.model.infer(*view_features(), cams, d_min, d_max, iters)
         W, H = v.size

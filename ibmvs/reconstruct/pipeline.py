@@ -23,7 +23,7 @@ from ibmvs.io.dense import write_dense_map
 from ibmvs.io.ply import write_point_cloud, write_vis
 from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, default_dtype, load_model, use_compile
 from ibmvs.model.compile import compile_networks
-from ibmvs.model.coarse_start import format_coarse_start
+from ibmvs.model.coarse_start import check_coarse_start, format_coarse_start, format_fine_end, resolve_fine_end
 from ibmvs.reconstruct.config import DEFAULT_MAX_SIZE, ReconstructConfig
 from ibmvs.reconstruct.depth_stage import DepthEstimator, available_bytes, estimate_view_bytes, view_grid
 from ibmvs.reconstruct.previews import write_confidence_preview, write_depth_preview
@@ -62,9 +62,11 @@ def _fit_memory(sizes: list[tuple[int, int]], max_size: int, cfg, stride: int, d
     """
     for _ in range(8):
         # the coarse start and the padded grid as DepthEstimator will have them
-        schedule, (H, W) = view_grid([working_size(w, h, max_size) for w, h in sizes], cfg.coarse_start, cfg.iters,
-                                     stride)
-        need = estimate_view_bytes(W, H, cfg.num_src, cfg.dtype, min(cfg.feature_cache, len(sizes)), schedule)
+        work_sizes = [working_size(w, h, max_size) for w, h in sizes]
+        schedule, (H, W) = view_grid(work_sizes, cfg.coarse_start, cfg.iters, stride)
+        fine_end = resolve_fine_end(cfg.fine_end, max(w for w, _ in work_sizes), max(h for _, h in work_sizes), cfg.iters)
+        check_coarse_start(schedule, cfg.iters, fine_end)  # both as resolved, before anything is written
+        need = estimate_view_bytes(W, H, cfg.num_src, cfg.dtype, min(cfg.feature_cache, len(sizes)), schedule, fine_end)
         free = available_bytes(device)
         if need <= 0.9 * free:
             return max_size
@@ -80,9 +82,9 @@ def _fit_memory(sizes: list[tuple[int, int]], max_size: int, cfg, stride: int, d
     return max_size
 
 
-def _image_sizes(coarse_start) -> str:
-    """How many image sizes a view runs the networks at: the full one and one per coarse-start pass."""
-    n = len(coarse_start) + 1
+def _image_sizes(scales) -> str:
+    """How many image sizes a view runs the networks at: one per pass (:attr:`DepthEstimator.scales`)."""
+    n = len(scales)
     return "1 image size" if n == 1 else f"{n} image sizes"
 
 
@@ -143,7 +145,7 @@ def _reconstruct(cfg: ReconstructConfig, dctx: distributed.DistContext, log, pro
     ranks = f", {dctx.world_size} ranks ({dctx.backend})" if dctx.distributed else ""
     log(f"ibmvs: {len(work.views)} views at up to {work.grid[0]}x{work.grid[1]}, S={cfg.num_src}, T={cfg.iters}, "
         f"device {inp.device}{ranks}, {cfg.dtype}, ops backend {ops.resolved_backend(cfg.backend)}"
-        + (f"; networks compiled at the first view, for each of its {_image_sizes(work.estimator.coarse_start)} "
+        + (f"; networks compiled at the first view, for each of its {_image_sizes(work.estimator.scales)} "
            "(at 1984x1312 on an H200 about 80 s in all with an empty compile cache, 17 s with a warm one; "
            "--no-compile skips it)" if cfg.compile else ""))
 
@@ -246,9 +248,12 @@ def _prepare_views(cfg: ReconstructConfig, dctx: distributed.DistContext, inp: _
     with dctx.guard("preparing the working views", record):  # ... that the other ranks then reuse
         if not dctx.is_main:
             views = make_work_views(inp.scene, ws.root, max_size)
-    estimator = DepthEstimator(inp.model, views, inp.device, cfg.dtype, cfg.feature_cache, cfg.coarse_start, cfg.iters)
+    estimator = DepthEstimator(inp.model, views, inp.device, cfg.dtype, cfg.feature_cache, cfg.coarse_start, cfg.iters,
+                               cfg.fine_end)
     log(f"coarse start: {format_coarse_start(estimator.coarse_start)}"
-        + (" (auto, by the depth-map size; --coarse-start none runs the paper's algorithm)" if cfg.coarse_start == "auto" else ""))
+        + (" (auto, by the depth-map size; --coarse-start none runs the paper's algorithm)" if cfg.coarse_start == "auto" else "")
+        + f"; fine end: {format_fine_end(estimator.fine_end)}"
+        + (" (auto, by the depth-map size; --fine-end none runs them all at full size)" if cfg.fine_end == "auto" else ""))
     with dctx.guard("writing the workspace", record):
         part = dctx.shard(range(len(views)))  # the depth-map-resolution images, in blocks over the ranks
         ws.write_images([views[i] for i in part], lambda k: estimator.image(part[k]))
@@ -258,7 +263,7 @@ def _prepare_views(cfg: ReconstructConfig, dctx: distributed.DistContext, inp: _
             atomic_write_text(ws.root / "ibmvs_config.json", json.dumps(
                 {"ibmvs_version": __version__, "config": cfg.to_dict(), "max_size": max_size,
                  "device": str(inp.device), "world_size": dctx.world_size,
-                 "coarse_start": [list(x) for x in estimator.coarse_start],
+                 "coarse_start": [list(x) for x in estimator.coarse_start], "fine_end": list(estimator.fine_end),
                  "backend": ops.resolved_backend(cfg.backend), "fusion": inp.fusion.__dict__,
                  "weights": str(inp.weights)}, indent=1, default=str))
     return _Work(ws, views, estimator, record)
@@ -273,6 +278,8 @@ def _estimate_depths(cfg: ReconstructConfig, dctx: distributed.DistContext, inp:
     d_ranges = [tuple(float(x) for x in plan.depth.ranges[i]) for i in range(len(views))]
     schedule = work.estimator.coarse_start  # as run ("auto" resolved), so the same schedule resumes either way
     coarse = {"coarse_start": [list(x) for x in schedule]} if schedule else {}  # old keys stay valid
+    if work.estimator.fine_end:
+        coarse["fine_end"] = list(work.estimator.fine_end)
     keys = [{"weights": weights_id, "iters": cfg.iters, **coarse, "sources": [views[s].name for s in plan.sources[i]],
              "depth_range": list(d_ranges[i]), "size": list(v.size), "dtype": cfg.dtype,
              "K": np.round(v.K, 9).tolist()} for i, v in enumerate(views)]

@@ -70,7 +70,8 @@ def available_bytes(device: torch.device) -> int:
 
 class DepthEstimator:
     """Runs IB-MVS per reference view; each image's FPN features are computed once (LRU cache), with a
-    coarse start also those of its downscaled copies, from the same copy of the image on the device."""
+    coarse start also those of its downscaled copies and with a fine end those of its magnified copy,
+    from the same copy of the image on the device."""
 
     def __init__(self, model: IBMVS, views: list[WorkView], device: torch.device, dtype: str, cache_size: int,
                  coarse_start: CoarseStart = (), iters: int | None = None, fine_end: FineEndSpec = ()):

@@ -119,8 +119,8 @@ def auto_fine_end(width: int, height: int, iterations: int) -> FineEnd:
     Chosen by a rule set before the measurements (benchmarks/README.md, "A fine end"): on the 72
     validation scenes per kind at 640x480 it gains 0.8 (objects) and 0.3 (rooms) points under 1 %,
     on the Middlebury motorcycle 7.7 and on the Lund door's sparse points 1.5; other sizes were not
-    measured. It costs about 2.5 times the CPU time per view and, on an H200, 1.35 times the time and
-    3.8 times the memory at 640x480.
+    measured. It costs about 2.5 times the CPU time per view and, on an H200 (``ibmvs bench
+    --no-compile``), 1.35 times the time and 3.8 times the peak memory at 640x480.
     """
     return AUTO_FINE_END if auto_coarse_start(width, height, iterations) == ((2, 2),) else ()
 

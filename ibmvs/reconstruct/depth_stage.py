@@ -8,8 +8,9 @@ import torch
 
 from ibmvs.geometry import relative_pose
 from ibmvs.model import IBMVS, Features, ViewCameras, auto_source_chunk, autocast, pad_to_multiple, use_channels_last
-from ibmvs.model.coarse_start import (CoarseStart, FineEnd, FineEndSpec, Schedule, coarse_start_passes, pass_scales,
-                                      resize_images, resolve_coarse_start, resolve_fine_end, schedule_multiple)
+from ibmvs.model.coarse_start import (CoarseStart, FineEnd, FineEndSpec, Schedule, check_coarse_start,
+                                      coarse_start_passes, pass_scales, resize_images, resolve_coarse_start,
+                                      resolve_fine_end, schedule_multiple)
 from ibmvs.reconstruct.views import WorkView
 
 #: Peak bytes per (padded) pixel and source view of one view's inference (for the sources that
@@ -42,15 +43,19 @@ def estimate_view_bytes(width: int, height: int, num_src: int, dtype: str, cache
     return int(w * h * (at_once * BYTES_PER_PIXEL_SOURCE[dtype] + BYTES_PER_PIXEL_REF[dtype]) + cached_images * feature_bytes)
 
 
-def view_grid(sizes: list[tuple[int, int]], coarse_start: CoarseStart, iterations: int,
-              stride: int) -> tuple[tuple[tuple[int, int], ...], tuple[int, int]]:
-    """The coarse start and the common padded grid of views of ``sizes`` ``(W, H)``: ``"auto"``
-    resolved by the largest side of all views (:func:`resolve_coarse_start`), and ``(Hp, Wp)``, the
-    largest height and width rounded up to ``stride`` times the schedule's largest factor. Used by
+def view_grid(sizes: list[tuple[int, int]], coarse_start: CoarseStart, fine_end: FineEndSpec, iterations: int,
+              stride: int) -> tuple[tuple[tuple[int, int], ...], FineEnd, tuple[int, int]]:
+    """The coarse start, the fine end and the common padded grid of views of ``sizes`` ``(W, H)``:
+    ``"auto"`` resolved by the largest side of all views (:func:`resolve_coarse_start`,
+    :func:`resolve_fine_end`; the two checked together), and ``(Hp, Wp)``, the largest height and
+    width rounded up to ``stride`` times the schedule's largest factor. Used by
     :class:`DepthEstimator` and, before any view exists, by reconstruct's memory check."""
-    schedule = resolve_coarse_start(coarse_start, max(w for w, _ in sizes), max(h for _, h in sizes), iterations)
+    W, H = max(w for w, _ in sizes), max(h for _, h in sizes)
+    schedule = resolve_coarse_start(coarse_start, W, H, iterations)
+    fine_end = resolve_fine_end(fine_end, W, H, iterations)
+    check_coarse_start(schedule, iterations, fine_end)
     step = stride * schedule_multiple(schedule)
-    return schedule, (max(-(-h // step) * step for _, h in sizes), max(-(-w // step) * step for w, _ in sizes))
+    return schedule, fine_end, (max(-(-h // step) * step for _, h in sizes), max(-(-w // step) * step for w, _ in sizes))
 
 
 def available_bytes(device: torch.device) -> int:
@@ -78,8 +83,8 @@ class DepthEstimator:
         self.model, self.views, self.device = model, views, device
         T = iters or model.cfg.iterations
         # the first iterations on downscaled images, the last on magnified ones; "auto": by the largest view and T
-        self.coarse_start, self.padded = view_grid([v.size for v in views], coarse_start, T, model.cfg.stride)
-        self.fine_end = resolve_fine_end(fine_end, max(v.size[0] for v in views), max(v.size[1] for v in views), T)
+        self.coarse_start, self.fine_end, self.padded = view_grid([v.size for v in views], coarse_start, fine_end, T,
+                                                                  model.cfg.stride)
         self.scales = tuple(scale for scale, _ in pass_scales(self.coarse_start, self.fine_end, T))  # encoded at
         self.dtype = dtype
         self.memory_format = torch.channels_last if use_channels_last(device) else torch.contiguous_format

@@ -23,7 +23,7 @@ from ibmvs.io.dense import write_dense_map
 from ibmvs.io.ply import write_point_cloud, write_vis
 from ibmvs.model import DEFAULT_WEIGHTS, IBMVS, default_dtype, load_model, use_compile
 from ibmvs.model.compile import compile_networks
-from ibmvs.model.coarse_start import check_coarse_start, format_coarse_start, format_fine_end, resolve_fine_end
+from ibmvs.model.coarse_start import format_coarse_start, format_fine_end
 from ibmvs.reconstruct.config import DEFAULT_MAX_SIZE, ReconstructConfig
 from ibmvs.reconstruct.depth_stage import DepthEstimator, available_bytes, estimate_view_bytes, view_grid
 from ibmvs.reconstruct.previews import write_confidence_preview, write_depth_preview
@@ -61,11 +61,10 @@ def _fit_memory(sizes: list[tuple[int, int]], max_size: int, cfg, stride: int, d
     ``sizes`` are the undistorted full sizes ``(W, H)``; nothing is written before this check.
     """
     for _ in range(8):
-        # the coarse start and the padded grid as DepthEstimator will have them
-        work_sizes = [working_size(w, h, max_size) for w, h in sizes]
-        schedule, (H, W) = view_grid(work_sizes, cfg.coarse_start, cfg.iters, stride)
-        fine_end = resolve_fine_end(cfg.fine_end, max(w for w, _ in work_sizes), max(h for _, h in work_sizes), cfg.iters)
-        check_coarse_start(schedule, cfg.iters, fine_end)  # both as resolved, before anything is written
+        # the coarse start, the fine end and the padded grid as DepthEstimator will have them (checked
+        # together here, before anything is written)
+        schedule, fine_end, (H, W) = view_grid([working_size(w, h, max_size) for w, h in sizes], cfg.coarse_start,
+                                               cfg.fine_end, cfg.iters, stride)
         need = estimate_view_bytes(W, H, cfg.num_src, cfg.dtype, min(cfg.feature_cache, len(sizes)), schedule, fine_end)
         free = available_bytes(device)
         if need <= 0.9 * free:
